@@ -1,0 +1,169 @@
+"""Rendered synthetic scene splits (:class:`SyntheticScene`), cached under ``home_dir()/scenes``."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import warnings
+import zlib
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..camera import intrinsics
+from ..config import home_dir
+from ..geometry import matrix_to_quat, quat_normalize
+from ..render import RENDERER_VERSION
+from ..results import atomic_write, atomic_write_text
+from ..scenes import get_scene
+from .formats import _hw
+
+DATA_VERSION = "1"
+
+
+def _sha(arrays: dict) -> dict:
+    return {k: hashlib.sha256(np.ascontiguousarray(v).tobytes()).hexdigest() for k, v in arrays.items()}
+
+
+class SyntheticScene(torch.utils.data.Dataset):
+    """A rendered synthetic scene split, as a torch ``Dataset`` of DESIGN.md item dicts.
+
+    ``SyntheticScene(name, split, image_size=64, n_seq=None, frames_per_seq=None, seed=0,
+    motion_blur=0, light_jitter=0.0, supersample=1, augment=None, cache=True)``
+
+    * ``image_size``: an int gives square (H, W) = (s, s) images; a pair gives (H, W).
+      ``K`` has the 7-Scenes field of view (f = 585/640 of the width, ~57.5 degrees),
+      centred principal point.
+    * ``split``: ``"train"`` (default ``n_seq=4`` sequences of ``frames_per_seq=100``
+      frames) or ``"test"`` (2 x 75). Train sequences are numbered 1..n_train_seq, test
+      sequences follow, so the splits are *different trajectories* through the same
+      region, as in 7-Scenes.
+    * ``motion_blur=k`` averages ``k`` renders over the frame's exposure;
+      ``light_jitter=a`` scales the light by a seeded factor in [1-a, 1+a] per frame.
+    * Rendered arrays are cached under ``home_dir()/scenes`` with a manifest (renderer
+      version, parameters, sha256 of every array); a stale or corrupt cache warns and
+      is rebuilt.
+
+    Attributes: ``images`` (N, 3, H, W), ``depths`` (N, 1, H, W), ``T_wc`` (N, 4, 4), ``t`` (N, 3),
+    ``q`` (N, 4), ``seq`` (N,), ``frame`` (N,), ``K`` (3, 3), ``height``, ``width``, ``scene``.
+    """
+
+    DEFAULTS = {"train": (4, 100), "test": (2, 75)}
+
+    def __init__(self, name: str, split: str = "train", image_size=64, n_seq: int | None = None,
+                 frames_per_seq: int | None = None, seed: int = 0, motion_blur: int = 0,
+                 light_jitter: float = 0.0, supersample: int = 1, augment=None, cache: bool = True,
+                 n_train_seq: int | None = None):
+        if split not in self.DEFAULTS:
+            raise ValueError(f"split must be 'train' or 'test', got {split!r}")
+        self.scene = get_scene(name)
+        self.name, self.split = name, split
+        self.height, self.width = _hw(image_size)
+        d_seq, d_frames = self.DEFAULTS[split]
+        self.n_seq = d_seq if n_seq is None else int(n_seq)
+        self.frames_per_seq = d_frames if frames_per_seq is None else int(frames_per_seq)
+        # test sequences are numbered after the train ones (disjoint trajectories)
+        self.n_train_seq = self.DEFAULTS["train"][0] if n_train_seq is None else int(n_train_seq)
+        first = 1 if split == "train" else self.n_train_seq + 1
+        self.seq_ids = list(range(first, first + self.n_seq))
+        self.seed, self.motion_blur, self.light_jitter = seed, int(motion_blur), float(light_jitter)
+        self.supersample = int(supersample)
+        self.augment = augment
+        self.K = intrinsics(585 / 640 * self.width, 585 / 640 * self.width, self.width / 2, self.height / 2)
+        self.params = {
+            "name": name, "split": split, "hw": [self.height, self.width], "seq_ids": self.seq_ids,
+            "frames_per_seq": self.frames_per_seq, "seed": seed, "motion_blur": self.motion_blur,
+            "light_jitter": self.light_jitter, "supersample": self.supersample,
+            "renderer": RENDERER_VERSION, "data": DATA_VERSION,
+        }
+        arrays = self._load_or_render(cache)
+        self.images = torch.from_numpy(arrays["images"]).float().div_(255.0)
+        self.depths = torch.from_numpy(arrays["depths"])
+        self.T_wc = torch.from_numpy(arrays["T_wc"])
+        self.seq = torch.from_numpy(arrays["seq"]).long()
+        self.frame = torch.from_numpy(arrays["frame"]).long()
+        self.t = self.T_wc[:, :3, 3].clone()
+        self.q = quat_normalize(matrix_to_quat(self.T_wc[:, :3, :3]))
+
+    # -- rendering and cache
+    def cache_key(self) -> str:
+        return hashlib.sha1(json.dumps(self.params, sort_keys=True).encode()).hexdigest()[:16]
+
+    def cache_paths(self) -> tuple[Path, Path]:
+        folder = home_dir() / "scenes"
+        stem = f"{self.name}_{self.split}_{self.height}x{self.width}_{self.cache_key()}"
+        return folder / f"{stem}.npz", folder / f"{stem}.json"
+
+    def _render(self) -> dict:
+        poses, imgs, depths, seqs, frames = [], [], [], [], []
+        n = self.frames_per_seq
+        light = self.scene.light_for(self.split)
+        for s in self.seq_ids:
+            tau = torch.linspace(0, 1, n)
+            T = self.scene.trajectory(s, n, seed=self.seed, tau=tau)
+            time = s + tau  # per-sequence time for moving objects
+            g = torch.Generator().manual_seed(zlib.crc32(f"light/{self.name}/{self.seed}/{s}".encode()))
+            scale = 1.0 + self.light_jitter * (2 * torch.rand(n, generator=g) - 1)
+            rgb, depth = self.scene.render(T, self.K, self.height, self.width, time=time, light=light,
+                                           light_scale=scale, supersample=self.supersample)
+            if self.motion_blur > 1:
+                acc = rgb.clone()
+                dt = 0.5 / max(n - 1, 1)  # exposure: half a frame interval
+                for k in range(1, self.motion_blur):
+                    tk = tau + dt * k / (self.motion_blur - 1)
+                    Tk = self.scene.trajectory(s, n, seed=self.seed, tau=tk)
+                    acc += self.scene.render(Tk, self.K, self.height, self.width, time=s + tk, light=light,
+                                             light_scale=scale, supersample=self.supersample)[0]
+                rgb = acc / self.motion_blur
+            poses.append(T)
+            imgs.append((rgb * 255.0).round().clamp(0, 255).to(torch.uint8))
+            depths.append(depth)
+            seqs.append(torch.full((n,), s))
+            frames.append(torch.arange(n))
+        return {"images": torch.cat(imgs).numpy(), "depths": torch.cat(depths).numpy().astype(np.float32),
+                "T_wc": torch.cat(poses).numpy().astype(np.float32), "seq": torch.cat(seqs).numpy().astype(np.int64),
+                "frame": torch.cat(frames).numpy().astype(np.int64)}
+
+    def _load_or_render(self, cache: bool) -> dict:
+        if not cache:
+            return self._render()
+        npz, manifest = self.cache_paths()
+        if npz.exists() or manifest.exists():
+            problem = None
+            try:
+                meta = json.loads(manifest.read_text())
+                if meta.get("params") != self.params:
+                    problem = "its parameters or renderer version differ"
+                else:
+                    with np.load(npz, allow_pickle=False) as f:
+                        arrays = {k: f[k] for k in f.files}
+                    if _sha(arrays) != meta.get("sha256"):
+                        problem = "its sha256 does not match the manifest"
+                    else:
+                        return arrays
+            except Exception as err:  # unreadable / truncated / missing half
+                problem = f"it could not be read ({type(err).__name__}: {err})"
+            warnings.warn(f"stale or corrupt scene cache {npz} ({problem}); re-rendering it", stacklevel=3)
+        arrays = self._render()
+        atomic_write(npz, lambda f: np.savez(f, **arrays))
+        atomic_write_text(manifest, json.dumps({"params": self.params, "sha256": _sha(arrays)}, indent=1))
+        return arrays
+
+    # -- Dataset protocol
+    def __len__(self) -> int:
+        return self.images.shape[0]
+
+    def __getitem__(self, i: int) -> dict:
+        item = {"image": self.images[i], "t": self.t[i], "q": self.q[i], "T_wc": self.T_wc[i], "K": self.K,
+                "depth": self.depths[i], "seq": int(self.seq[i]), "frame": int(self.frame[i])}
+        if self.augment is not None:
+            item = self.augment(item, i)
+        return item
+
+    def __repr__(self) -> str:
+        return (f"SyntheticScene({self.name!r}, {self.split!r}, {len(self)} frames of {self.height}x{self.width}, "
+                f"sequences {self.seq_ids})")
+
+
+# ----------------------------------------------------------------------------- real datasets
