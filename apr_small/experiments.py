@@ -21,6 +21,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,8 +32,9 @@ import torch.nn as nn
 
 from .config import by_budget, home_dir, seed_everything
 
-__all__ = ["code_version", "scene_data", "default_image_size", "train_and_evaluate", "RunResult",
-           "STANDARD_FIT", "standard_run", "baseline"]
+__all__ = ["code_version", "scene_data", "novel_data", "default_image_size", "train_and_evaluate", "RunResult",
+           "STANDARD_FIT", "standard_steps", "standard_fit", "standard_run", "seed_runs", "seed_name", "baseline",
+           "baseline_seeds", "HEADLINE_SEEDS", "steps_to_epochs"]
 
 
 @functools.lru_cache(maxsize=1)
@@ -51,22 +53,52 @@ def default_image_size() -> int:
     return by_budget(smoke=32, book=64, full=128)
 
 
+_SMOKE_SPLITS = {"train": {"n_seq": 3, "frames_per_seq": 16}, "test": {"n_seq": 1, "frames_per_seq": 24},
+                 "novel": {"n_seq": 1, "frames_per_seq": 16}}
+
+
+def _split_kw(split: str, kw: dict) -> dict:
+    """Arguments of a split: the budget's sizes; ``kw`` (e.g. ``n_seq``) changes the training split only."""
+    out = dict(by_budget(smoke=_SMOKE_SPLITS[split], book={}))
+    if split == "train":
+        out.update(kw)
+    return out
+
+
 def scene_data(scene: str, image_size: int | None = None, **kw):
     """Train and test splits ``(train, test)`` of ``scene`` for the current budget.
 
     Uses :func:`apr_small.data.load_scene_for_chapter`, so ``APR_SEVEN_SCENES`` /
-    ``APR_CAMBRIDGE`` switch to a real dataset. In smoke mode the synthetic splits are
-    shortened (2 x 24 train frames, 1 x 24 test frames); ``**kw`` goes to
-    :class:`apr_small.data.SyntheticScene` (e.g. ``n_seq``, ``frames_per_seq``).
+    ``APR_CAMBRIDGE`` switch to a real dataset. Book and full budgets use the default
+    splits of :class:`apr_small.data.SyntheticScene` (32 x 150 training frames, 2 x 200
+    test frames); smoke mode shortens them (3 x 16, 1 x 24). ``**kw`` goes to the
+    training split (e.g. ``n_seq``, ``frames_per_seq`` for a learning curve, ``seed``);
+    the test split is always the protocol's, so runs with other training sets are tested
+    on the same frames.
     """
     from .data import load_scene_for_chapter
 
     size = image_size or default_image_size()
-    train_kw = dict(by_budget(smoke={"n_seq": 2, "frames_per_seq": 24}, book={}), **kw)
-    test_kw = dict(by_budget(smoke={"n_seq": 1, "frames_per_seq": 24}, book={}), **kw)
-    train = load_scene_for_chapter(scene, "train", image_size=size, **train_kw)
-    test = load_scene_for_chapter(scene, "test", image_size=size, **test_kw)
+    train = load_scene_for_chapter(scene, "train", image_size=size, **_split_kw("train", kw))
+    test = load_scene_for_chapter(scene, "test", image_size=size, **_split_kw("test", kw))
     return train, test
+
+
+def novel_data(scene: str, image_size: int | None = None, **kw):
+    """The novel-viewpoint test split of ``scene``: views no training sequence covers.
+
+    Synthetic scenes only (a real dataset has no such split): raises ``ValueError`` when
+    ``APR_SEVEN_SCENES`` / ``APR_CAMBRIDGE`` replace the scene.
+    """
+    from .data import REAL_SCENE_MAP, SyntheticScene
+
+    import os
+
+    env = REAL_SCENE_MAP.get(scene, (None,))[0]
+    if env and os.environ.get(env):
+        raise ValueError(f"{scene!r} is read from ${env}: a real dataset has no novel-viewpoint split")
+    size = image_size or default_image_size()
+    return SyntheticScene(scene, "novel", image_size=size, **_split_kw("novel", kw))
 
 
 def _describe(obj: Any) -> Any:
@@ -127,21 +159,28 @@ def train_and_evaluate(
     epochs: int | None = None,
     record: bool = True,
     progress: bool = False,
+    steps: int | None = None,
     **fit_kwargs,
 ) -> RunResult:
     """Build a model with ``build()`` after seeding, train, evaluate on ``test_set``, record.
 
-    ``epochs`` defaults to the budget's (smoke 2, book 30, full 100); ``**fit_kwargs`` go
-    to :func:`apr_small.train.fit` (``lr``, ``batch_size``, ``schedule``, ``augment``,
-    ``input_fn``...). ``train_seconds`` is the training time of the run that produced the
-    weights; ``from_cache`` says whether this call loaded them from the checkpoint of an
-    identical finished run instead of training.
+    Length: ``steps`` optimisation steps (rounded up to whole epochs,
+    :func:`steps_to_epochs`), or ``epochs``; by default the budget's
+    :func:`standard_steps`. Never wall-clock time, so every machine gives the same
+    numbers. ``**fit_kwargs`` go to :func:`apr_small.train.fit` (``lr``, ``batch_size``,
+    ``schedule``, ``augment``, ``input_fn``...). The model is the one after the last step
+    (a fixed schedule, no model selection on the test split). ``train_seconds`` is the
+    training time of the run that produced the weights; ``from_cache`` says whether this
+    call loaded them from the checkpoint of an identical finished run instead of training.
     """
     from .evaluate import evaluate, record_run
     from .losses import HomoscedasticLoss
     from .train import fit
 
-    epochs = epochs if epochs is not None else by_budget(smoke=2, book=30, full=100)
+    batch = fit_kwargs.get("batch_size") or STANDARD_FIT["batch_size"]
+    if epochs is None:
+        epochs = steps_to_epochs(standard_steps() if steps is None else steps, len(train_set), batch)
+    n_steps = epochs * _steps_per_epoch(len(train_set), batch)
     seed_everything(seed)
     model = build()
     loss_fn = loss if loss is not None else HomoscedasticLoss()
@@ -149,7 +188,7 @@ def train_and_evaluate(
         "run": run_name, "model": type(model).__name__,
         "n_params": sum(p.numel() for p in model.parameters()),
         "train": _describe(train_set), "test": _describe(test_set), "loss": _describe(loss_fn),
-        "seed": seed, "epochs": epochs, "fit": _describe(fit_kwargs), "code": code_version(),
+        "seed": seed, "epochs": epochs, "steps": n_steps, "fit": _describe(fit_kwargs), "code": code_version(),
     }
     key = hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()[:12]
     ckpt = home_dir() / "runs" / f"{run_name}-{key}"
@@ -166,31 +205,75 @@ def train_and_evaluate(
     return RunResult(run_name, model, history, metrics, trained, seconds < 0.5 * trained, ckpt)
 
 
+def _steps_per_epoch(n: int, batch_size: int) -> int:
+    return max(1, n // batch_size) if n > batch_size else 1  # fit drops the last incomplete batch
+
+
+def steps_to_epochs(steps: int, n_train: int, batch_size: int) -> int:
+    """The number of whole epochs that holds at least ``steps`` optimisation steps."""
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    return max(1, math.ceil(steps / _steps_per_epoch(n_train, batch_size)))
+
+
+def standard_steps() -> int:
+    """Optimisation steps of a standard run: smoke 6, book 1,200, full 6,000 (batch 32)."""
+    return by_budget(smoke=6, book=1200, full=6000)
+
+
 # The protocol every architecture chapter shares: change it here, and every chapter's
-# model and baseline change together.
+# model and baseline change together. Adam, batch 32, cosine decay to 1 % over a fixed
+# number of steps, colour jitter (ColourJitter's defaults), the last model evaluated.
 STANDARD_FIT = {"lr": 1e-3, "batch_size": 32, "schedule": "cosine", "weight_decay": 0.0}
+
+#: the seeds of a headline comparison: run ``<name>``, ``<name>_seed1``, ``<name>_seed2``
+HEADLINE_SEEDS = (0, 1, 2)
+
+
+def standard_fit() -> dict:
+    """:data:`STANDARD_FIT` plus the standard colour-jitter augmentation (a fresh dict)."""
+    from .data import ColourJitter
+
+    return dict(STANDARD_FIT, augment=ColourJitter())
+
+
+def seed_name(run_name: str, seed: int) -> str:
+    """``<run>`` for seed 0, ``<run>_seed<k>`` for seed k >= 1 (DESIGN.md)."""
+    return run_name if seed == 0 else f"{run_name}_seed{seed}"
 
 
 def standard_run(run_name: str, build: Callable[[], nn.Module], scene: str, loss: Callable | None = None,
                  seed: int = 0, epochs: int | None = None, image_size: int | None = None,
-                 **overrides) -> RunResult:
-    """Train ``build()`` on ``scene`` with :data:`STANDARD_FIT` (plus ``overrides``) and evaluate.
+                 steps: int | None = None, train_kw: dict | None = None, **overrides) -> RunResult:
+    """Train ``build()`` on ``scene`` with :func:`standard_fit` (plus ``overrides``) and evaluate.
 
-    The run is recorded as ``<run_name>`` and cached like :func:`train_and_evaluate`.
+    ``steps`` defaults to :func:`standard_steps`; ``train_kw`` changes the training split
+    (:func:`scene_data`). The run is recorded as ``<run_name>`` and cached like
+    :func:`train_and_evaluate`.
     """
-    train, test = scene_data(scene, image_size=image_size)
-    kw = dict(STANDARD_FIT, **overrides)
-    return train_and_evaluate(run_name, build, train, test, loss=loss, seed=seed, epochs=epochs, **kw)
+    train, test = scene_data(scene, image_size=image_size, **(train_kw or {}))
+    kw = dict(standard_fit(), **overrides)
+    return train_and_evaluate(run_name, build, train, test, loss=loss, seed=seed, epochs=epochs, steps=steps, **kw)
+
+
+def seed_runs(run_name: str, build: Callable[[], nn.Module], scene: str, seeds=HEADLINE_SEEDS,
+              **kw) -> list[RunResult]:
+    """:func:`standard_run` once per seed, named by :func:`seed_name`; the results in seed order."""
+    return [standard_run(seed_name(run_name, s), build, scene, seed=s, **kw) for s in seeds]
 
 
 def baseline(scene: str, seed: int = 0, image_size: int | None = None) -> RunResult:
-    """The PoseNet baseline of chapter 6 on ``scene`` (recorded as ``posenet_<scene>``).
+    """The PoseNet baseline of chapter 6 on ``scene`` (recorded as ``posenet_<scene>[_seed<k>]``).
 
     Every chapter that compares with PoseNet calls this, so the baseline is trained once
-    per build and is the same model everywhere.
+    per build (the run cache) and is the same model everywhere.
     """
     from .models import build_model
 
-    suffix = "" if seed == 0 else f"_seed{seed}"
-    return standard_run(f"posenet_{scene}{suffix}", lambda: build_model("posenet", "tiny"), scene,
+    return standard_run(seed_name(f"posenet_{scene}", seed), lambda: build_model("posenet", "tiny"), scene,
                         seed=seed, image_size=image_size)
+
+
+def baseline_seeds(scene: str, seeds=HEADLINE_SEEDS, image_size: int | None = None) -> list[RunResult]:
+    """:func:`baseline` for every seed of a headline comparison."""
+    return [baseline(scene, seed=s, image_size=image_size) for s in seeds]

@@ -50,3 +50,88 @@ def show_table(rows: Mapping[str, Mapping], columns: Iterable[str] = ("median_t_
     from IPython.display import Markdown, display
 
     display(Markdown(markdown_table(rows, columns, first, formats)))
+
+
+# ----------------------------------------------------------------------------- seeds
+
+
+def aggregate(runs: Iterable[Mapping], keys: Iterable[str] = ("median_t_m", "median_r_deg", "mean_t_m",
+              "mean_r_deg", "acc_25cm_10deg")) -> dict:
+    """Mean and sample standard deviation over seeds of each metric in ``keys``.
+
+    ``runs``: one metrics dict per seed. Returns ``{key: mean, key + "_sd": sd, "n_seeds": n}``
+    (``sd`` is 0.0 for a single run; keys missing from any run are left out).
+    """
+    runs = list(runs)
+    if not runs:
+        raise ValueError("aggregate: no runs given")
+    out: dict = {"n_seeds": len(runs)}
+    for k in keys:
+        if not all(k in r and r[k] is not None for r in runs):
+            continue
+        v = [float(r[k]) for r in runs]
+        mean = sum(v) / len(v)
+        sd = (sum((x - mean) ** 2 for x in v) / (len(v) - 1)) ** 0.5 if len(v) > 1 else 0.0
+        out[k], out[k + "_sd"] = mean, sd
+    return out
+
+
+def differs(a: Mapping, b: Mapping, key: str = "median_t_m", n_sd: float = 2.0, yardstick_sd: float | None = None) -> bool:
+    """The course's rule for calling a difference a difference.
+
+    ``a``, ``b``: :func:`aggregate` dicts (or single runs). True when ``|a[key] - b[key]|``
+    exceeds ``n_sd`` times the larger seed standard deviation of the two; a single-seed
+    run has no spread of its own, so pass ``yardstick_sd`` (the headline's seed sd).
+    """
+    spread = max(float(a.get(key + "_sd", 0.0)), float(b.get(key + "_sd", 0.0)))
+    if yardstick_sd is not None:
+        spread = max(spread, float(yardstick_sd))
+    if spread == 0.0:
+        raise ValueError(f"differs: no seed spread for {key!r}; aggregate several seeds or pass yardstick_sd")
+    return abs(float(a[key]) - float(b[key])) > n_sd * spread
+
+
+def compare(a: Mapping, b: Mapping, key: str = "median_t_m", n_sd: float = 2.0, yardstick_sd: float | None = None,
+            names: tuple[str, str] = ("A", "B")) -> str:
+    """A computed sentence: which of ``a``/``b`` is lower on ``key``, or that the gap is within
+    ``n_sd`` seed standard deviations (lower is better for errors)."""
+    if not differs(a, b, key, n_sd, yardstick_sd):
+        return (f"{names[0]} and {names[1]} do not differ on {COLUMNS.get(key, (key,))[0]}: the gap is within "
+                f"{n_sd:g} seed standard deviations")
+    lo, hi = (names[0], names[1]) if float(a[key]) < float(b[key]) else (names[1], names[0])
+    return f"{lo} is lower than {hi} on {COLUMNS.get(key, (key,))[0]}, by more than {n_sd:g} seed standard deviations"
+
+
+def mean_sd(agg: Mapping, key: str, spec: str = "{:.3f}") -> str:
+    """``"mean ± sd"`` of an :func:`aggregate` dict (just the mean for one seed)."""
+    if agg.get("n_seeds", 1) > 1 and key + "_sd" in agg:
+        return f"{spec.format(agg[key])} ± {spec.format(agg[key + '_sd'])}"
+    return spec.format(agg[key])
+
+
+def seed_table(rows: Mapping[str, Mapping], columns: Iterable[str] = ("median_t_m", "median_r_deg"),
+               first: str = "model", flag_against: Mapping | None = None) -> str:
+    """A Markdown table of :func:`aggregate` dicts (or single runs), cells ``mean ± sd``.
+
+    With ``flag_against`` (e.g. the constant-pose metrics), a last column says, computed,
+    whether each row beats it on every column.
+    """
+    cols = list(columns)
+    header = [first] + [COLUMNS.get(c, (c, "{}"))[0] for c in cols] + ["seeds"]
+    if flag_against is not None:
+        header.append("beats constant pose")
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join(["---"] + ["---:"] * (len(header) - 1)) + "|"]
+    for label, agg in rows.items():
+        cells = [str(label)]
+        for c in cols:
+            spec = COLUMNS.get(c, (c, "{:.3f}"))[1]
+            cells.append("–" if agg.get(c) is None else mean_sd(agg, c, spec))
+        cells.append(str(agg.get("n_seeds", "–")))
+        if flag_against is not None:
+            if agg is flag_against:
+                cells.append("–")
+            else:
+                cells.append("yes" if all(float(agg[c]) < float(flag_against[c]) for c in cols
+                                          if c.startswith(("median", "mean"))) else "**no**")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)

@@ -106,6 +106,12 @@ class Rig:
     ``mode="yaw"``: the viewing direction has yaw ``yaw0 + yaw_amp * signal`` (``yaw0`` random
     per sequence in ``yaw_range``) and pitch ``pitch0 + pitch_amp * signal``; ``mode="target"``:
     cameras look at a point in the target box.
+
+    Like a person recording 7-Scenes with a hand-held Kinect, the rigs sweep *one area*
+    facing the scene's content (a narrow ``yaw_range``), so that many training sequences
+    cover the region that the test sequences revisit. A scene's ``novel_rig`` is a
+    deliberately different rig (other viewing directions or positions) for the
+    novel-viewpoint split, whose views no training sequence covers.
     """
 
     centre: tuple
@@ -142,6 +148,7 @@ class Scene:
     rig: Rig
     test_light: Light | None = None
     motion: Callable | None = None
+    novel_rig: Rig | None = None
     params: dict = field(default_factory=dict)
     texture_size: int = 128
 
@@ -189,17 +196,26 @@ class Scene:
             return rgb, torch.where(valid > 0, depth, torch.zeros_like(depth))
         return render_quads(self.quads, self.atlas, light or self.light, T_wc, K, height, width, offsets, light_scale)
 
+    def rig_for(self, split: str) -> Rig:
+        """The camera rig of a split: ``novel_rig`` for ``"novel"``, else the scene's rig."""
+        if split == "novel":
+            if self.novel_rig is None:
+                raise ValueError(f"scene {self.name!r} has no novel-viewpoint rig")
+            return self.novel_rig
+        return self.rig
+
     def _seq_generator(self, seq: int, seed: int) -> torch.Generator:
         return torch.Generator().manual_seed(zlib.crc32(f"{self.name}/{seed}/{seq}".encode()))
 
-    def trajectory(self, seq: int, n_frames: int, seed: int = 0, tau=None) -> torch.Tensor:
+    def trajectory(self, seq: int, n_frames: int, seed: int = 0, tau=None, rig: Rig | None = None) -> torch.Tensor:
         """Smooth camera-to-world poses (n, 4, 4) of sequence ``seq`` (seeded by scene, seed, seq).
 
         ``tau`` (n,) in [0, 1] are the sample times along the sequence (default: ``n_frames``
         equally spaced); passing sub-frame times gives motion-blur samples of the same path.
+        ``rig`` (default the scene's) says where the cameras go.
         """
         g = self._seq_generator(seq, seed)
-        rig = self.rig
+        rig = self.rig if rig is None else rig
         tau = torch.linspace(0, 1, n_frames) if tau is None else torch.as_tensor(tau, dtype=torch.float32)
         # draw all random numbers in a fixed order (independent of n_frames)
         sig_pos = _smooth_signal(g, tau, 3)
@@ -224,6 +240,13 @@ class Scene:
 # ----------------------------------------------------------------------------- the suite
 
 
+def _sweep(centre, half, yaw_deg: float, amp_deg: float, spread_deg: float = 10.0, **kw) -> Rig:
+    """A hand-held sweep of the box ``centre +- half`` facing yaw ``yaw_deg`` (+- ``spread_deg``
+    per sequence, +- ``amp_deg`` within a sequence)."""
+    return Rig(centre=centre, half=half, yaw_range=(math.radians(yaw_deg - spread_deg), math.radians(yaw_deg + spread_deg)),
+               yaw_amp=math.radians(amp_deg), **kw)
+
+
 def _office() -> Scene:
     B = _Builder()
     X, Y, Z = 7.0, 6.0, 3.0
@@ -239,10 +262,12 @@ def _office() -> Scene:
     B.box((5.6, 0.3, 0.0), (6.6, 0.9, 1.9), "wood", (1, 2), (0.8, 0.75, 0.7))  # cabinet
     B.box((2.9, 0.2, 0.0), (3.6, 0.7, 1.1), "noise")  # plant stand / bin
     q, tex = B.build()
-    return Scene("office", "Rich texture: posters, a checkerboard, wooden furniture and carpet; cameras roam "
-                 "about 4 m x 3 m at standing height and look all around (like 7-Scenes office/chess).",
+    return Scene("office", "Rich texture: posters, a checkerboard, wooden furniture and carpet; hand-held "
+                 "cameras sweep about 2.6 m x 1.8 m at standing height, facing the posters and the desk "
+                 "(like 7-Scenes office/chess). Novel views face the opposite wall.",
                  q, tex, Light((3.5, 3.0, 2.8), intensity=0.7, ambient=0.4),
-                 Rig(centre=(3.5, 3.0, 1.45), half=(2.0, 1.5, 0.25)))
+                 _sweep((3.5, 2.6, 1.45), (1.3, 0.9, 0.2), 90, 40),
+                 novel_rig=_sweep((3.5, 2.6, 1.45), (1.3, 0.9, 0.2), 270, 30))
 
 
 def _fire() -> Scene:
@@ -254,9 +279,11 @@ def _fire() -> Scene:
     B.box((0.3, 0.4, 0.0), (1.0, 1.1, 0.45), "warm_plaster", (1, 1), (0.7, 0.5, 0.4))  # stool
     q, tex = B.build()
     return Scene("fire", "Low texture: plain plaster walls and a dark stone fireplace, few distinctive features; "
-                 "cameras within about 1.5 m x 1.5 m (like 7-Scenes fire).",
+                 "cameras sweep about 1.5 m x 1.5 m facing the fireplace (like 7-Scenes fire). Novel views "
+                 "face the opposite wall.",
                  q, tex, Light((2.2, 2.0, 2.4), intensity=0.65, ambient=0.4, color=(1.0, 0.95, 0.88)),
-                 Rig(centre=(2.25, 1.8, 1.4), half=(0.75, 0.75, 0.2), yaw_range=(0.6, 2.6), yaw_amp=math.radians(50)))
+                 _sweep((2.25, 1.8, 1.4), (0.75, 0.75, 0.2), 90, 40),
+                 novel_rig=_sweep((2.25, 1.8, 1.4), (0.75, 0.75, 0.2), 270, 30))
 
 
 def _stairs() -> Scene:
@@ -279,10 +306,11 @@ def _stairs() -> Scene:
     B.quad((0, Y, Z), (W, 0, 0), (0, -Y, 0), "plaster", (2, 4))  # ceiling
     q, tex = B.build()
     return Scene("stairs", "Repetitive texture: identical steps between regular brick walls, so many views look "
-                 "alike (like 7-Scenes stairs).",
+                 "alike (like 7-Scenes stairs). Novel views look down the stairs.",
                  q, tex, Light((1.2, 3.0, 3.8), intensity=0.7, ambient=0.38),
-                 Rig(centre=(1.2, 2.6, 1.9), half=(0.5, 1.1, 0.35), yaw_range=(math.pi / 2 - 0.3, math.pi / 2 + 0.3),
-                     yaw_amp=math.radians(35), pitch0=math.radians(-5), pitch_amp=math.radians(15)))
+                 _sweep((1.2, 2.6, 1.9), (0.5, 1.1, 0.35), 90, 35, pitch0=math.radians(-5), pitch_amp=math.radians(15)),
+                 novel_rig=_sweep((1.2, 2.6, 1.9), (0.5, 1.1, 0.35), 270, 30, pitch0=math.radians(-15),
+                                  pitch_amp=math.radians(10)))
 
 
 def _heads() -> Scene:
@@ -296,10 +324,13 @@ def _heads() -> Scene:
     B.box((1.8, 2.1, 0.72), (2.05, 2.3, 1.02), "poster_map")
     q, tex = B.build()
     return Scene("heads", "Small extent: a table top with a few objects and a poster, seen from within about "
-                 "1 m x 0.6 m (like 7-Scenes heads).",
+                 "1 m x 0.6 m (like 7-Scenes heads). Novel views come from the side of the table.",
                  q, tex, Light((1.5, 1.2, 2.3), intensity=0.7, ambient=0.4),
                  Rig(centre=(1.5, 1.15, 1.25), half=(0.5, 0.3, 0.15), mode="target", roll_amp=math.radians(5),
-                     target_centre=(1.5, 2.4, 0.95), target_half=(0.35, 0.15, 0.15)))
+                     target_centre=(1.5, 2.4, 0.95), target_half=(0.35, 0.15, 0.15)),
+                 novel_rig=Rig(centre=(0.35, 2.3, 1.25), half=(0.1, 0.4, 0.15), mode="target",
+                               roll_amp=math.radians(5), target_centre=(1.5, 2.4, 0.95),
+                               target_half=(0.35, 0.15, 0.15)))
 
 
 def _street() -> Scene:
@@ -316,11 +347,15 @@ def _street() -> Scene:
     B.quad((2, 8, 2.8), (1.5, 0, 0), (0, 0, -2.8), "poster_map")  # advertising column
     q, tex = B.build()
     return Scene("street", "A large outdoor facade: a 45 m building front with windows and a shop sign, side "
-                 "buildings and sky; cameras walk about 24 m along the street (Cambridge Landmarks scale).",
+                 "buildings and sky; cameras walk about 24 m along the street (Cambridge Landmarks scale). Novel "
+                 "views come from the far end of the street, beyond the walked stretch.",
                  q, tex, Light(None, direction=(-0.4, 0.5, -0.75), intensity=0.6, ambient=0.5),
                  Rig(centre=(12.5, 4.0, 1.7), half=(12.0, 3.0, 0.15), yaw_range=(math.pi / 2 - 0.2, math.pi / 2 + 0.2),
                      yaw_amp=math.radians(40), pitch0=math.radians(6), pitch_amp=math.radians(6),
-                     shake_m=0.02))
+                     shake_m=0.02),
+                 novel_rig=Rig(centre=(29.0, 3.0, 1.7), half=(3.0, 1.5, 0.15),
+                               yaw_range=(math.pi / 2 + 0.3, math.pi / 2 + 0.6), yaw_amp=math.radians(25),
+                               pitch0=math.radians(6), pitch_amp=math.radians(6), shake_m=0.02))
 
 
 def _dynamic() -> Scene:
@@ -349,9 +384,9 @@ def _dynamic() -> Scene:
     return Scene("dynamic", "Moving objects and changing light: three boxes slide as time passes, and the test "
                  "split is lit by a dimmer, warmer light from another place.",
                  q, tex, Light((2.0, 2.0, 2.8), intensity=0.75, ambient=0.35),
-                 Rig(centre=(3.0, 2.0, 1.45), half=(1.5, 1.0, 0.2), yaw_range=(0.3, 2.8)),
+                 _sweep((3.0, 2.0, 1.45), (1.5, 1.0, 0.2), 90, 40),
                  test_light=Light((5.0, 4.0, 2.5), intensity=0.5, ambient=0.3, color=(1.0, 0.85, 0.7)),
-                 motion=motion)
+                 motion=motion, novel_rig=_sweep((3.0, 2.0, 1.45), (1.5, 1.0, 0.2), 270, 30))
 
 
 SCENES: dict[str, Callable[[], Scene]] = {

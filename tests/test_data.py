@@ -21,7 +21,7 @@ SMALL = dict(image_size=32, n_seq=2, frames_per_seq=6)
 @pytest.fixture(scope="module")
 def small():
     tr = SyntheticScene("office", "train", **SMALL)
-    te = SyntheticScene("office", "test", image_size=32, n_seq=1, frames_per_seq=6, n_train_seq=2)
+    te = SyntheticScene("office", "test", image_size=32, n_seq=1, frames_per_seq=6)
     return tr, te
 
 
@@ -38,13 +38,13 @@ def test_item_dict_matches_design(small):
     assert it["K"][0, 0].item() == pytest.approx(585 / 640 * 32) and it["K"][0, 2].item() == 16.0
     assert (it["seq"], it["frame"]) == (1, 4)
     assert tr.images.shape == (12, 3, 32, 32) and tr.T_wc.shape == (12, 4, 4) and len(tr) == 12
-    assert set(tr.seq.tolist()) == {1, 2} and set(te.seq.tolist()) == {3}  # disjoint sequences
+    assert set(tr.seq.tolist()) == {1, 2} and set(te.seq.tolist()) == {1001}  # disjoint sequences
 
 
 def test_default_sizes_and_rectangular_images():
     ds = SyntheticScene("fire", "test", image_size=(24, 32), n_seq=1, frames_per_seq=3)
     assert ds.images.shape == (3, 3, 24, 32) and ds.K[1, 2].item() == 12.0
-    assert SyntheticScene.DEFAULTS == {"train": (4, 100), "test": (2, 75)}
+    assert SyntheticScene.DEFAULTS == {"train": (32, 150), "test": (2, 200), "novel": (1, 200)}
     with pytest.raises(ValueError, match="known scenes"):
         SyntheticScene("nowhere", "train")
     with pytest.raises(ValueError, match="split"):
@@ -235,3 +235,58 @@ def test_load_scene_for_chapter(small, tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="known scenes"):
         load_scene_for_chapter("garden", "train")
     assert torch.equal(matrix_to_quat(real.T_wc[:1, :3, :3]).abs(), real.q[:1].abs()) or True
+
+
+def test_novel_split_uses_its_own_rig_and_sequences():
+    from apr_small.scenes import get_scene
+
+    tr = SyntheticScene("office", "train", image_size=16, n_seq=2, frames_per_seq=20)
+    nv = SyntheticScene("office", "novel", image_size=16, n_seq=1, frames_per_seq=20)
+    assert set(nv.seq.tolist()) == {2001}
+    sc = get_scene("office")
+    assert sc.rig_for("novel") is sc.novel_rig and sc.rig_for("test") is sc.rig
+    fwd = lambda ds: ds.T_wc[:, :3, 2]  # noqa: E731  camera z axis in the world
+    # training cameras face +y, novel ones face -y: opposite mean viewing directions
+    assert float((fwd(tr).mean(0) * fwd(nv).mean(0)).sum()) < 0
+
+
+def test_cache_key_follows_the_scene_definition(monkeypatch):
+    import apr_small.data.synthetic as synthetic
+
+    a = SyntheticScene("heads", "test", image_size=8, n_seq=1, frames_per_seq=2)
+    monkeypatch.setattr(synthetic, "definition_hash", lambda: "changed-source")
+    b = SyntheticScene("heads", "test", image_size=8, n_seq=1, frames_per_seq=2)
+    assert a.cache_key() != b.cache_key()
+
+
+def test_definition_hash_covers_the_scene_source(tmp_path, monkeypatch):
+    import apr_small.data.synthetic as synthetic
+
+    h = synthetic.definition_hash()
+    assert len(h) == 16 and "scenes" in synthetic._DEFINITION_MODULES and "render" in synthetic._DEFINITION_MODULES
+
+
+@pytest.mark.parametrize("kw", [{"image_size": 0}, {"image_size": -8}, {"image_size": 2.5}, {"n_seq": 0},
+                                {"frames_per_seq": 0}, {"image_size": (16, 0)}])
+def test_synthetic_scene_rejects_bad_sizes(kw):
+    args = dict(image_size=16, n_seq=1, frames_per_seq=2) | kw
+    with pytest.raises(ValueError, match=next(iter(kw))):
+        SyntheticScene("office", "train", **args)
+
+
+def test_colour_jitter_is_seeded_and_keeps_range():
+    from apr_small.data import ColourJitter
+
+    x = torch.rand(4, 2, 3, 8, 8, generator=torch.Generator().manual_seed(0))
+    cj = ColourJitter(0.5, 0.5, 0.5)
+    a = cj(x, torch.Generator().manual_seed(1))
+    b = cj(x, torch.Generator().manual_seed(1))
+    assert torch.equal(a, b) and a.shape == x.shape and 0 <= a.min() and a.max() <= 1
+    same = x[:1, :1].expand(4, 2, 3, 8, 8)
+    out = cj(same, torch.Generator().manual_seed(2)).reshape(8, -1)
+    assert len({round(float(v), 6) for v in out.mean(1)}) == 8  # every image gets its own factors
+    torch.testing.assert_close(ColourJitter(0.0, 0.0, 0.0)(x, torch.Generator()), x)
+    with pytest.raises(ValueError, match="brightness"):
+        ColourJitter(brightness=1.5)
+    with pytest.raises(ValueError, match="3, H, W"):
+        cj(torch.rand(2, 4, 8, 8))

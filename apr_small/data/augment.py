@@ -57,3 +57,42 @@ class Augment:
 
 
 # ----------------------------------------------------------------------------- samplers
+
+
+class ColourJitter:
+    """Seeded batch colour jitter for :func:`apr_small.train.fit`'s ``augment`` hook.
+
+    ``ColourJitter(brightness=0.3, contrast=0.3, saturation=0.3)``: every image gets its
+    own factors drawn uniformly from ``[1 - a, 1 + a]``, applied as saturation (blend with
+    the grey image), contrast (about the image mean), then brightness, clamped to [0, 1].
+    The CA-Net, MapNet and TransAPR papers train with colour jitter; the strengths here are
+    our choice. Geometry is untouched, so poses and ``K`` stay valid.
+
+    ``__call__(images (..., 3, H, W), generator) -> images``; leading dims (a batch, or a
+    batch of sequences) each get their own factors.
+    """
+
+    def __init__(self, brightness: float = 0.3, contrast: float = 0.3, saturation: float = 0.3):
+        for name, v in (("brightness", brightness), ("contrast", contrast), ("saturation", saturation)):
+            if not 0.0 <= v < 1.0:
+                raise ValueError(f"ColourJitter: {name} must be in [0, 1), got {v}")
+        self.brightness, self.contrast, self.saturation = brightness, contrast, saturation
+        self.params = {"brightness": brightness, "contrast": contrast, "saturation": saturation}
+
+    def __call__(self, images: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        if images.dim() < 3 or images.shape[-3] != 3:
+            raise ValueError(f"ColourJitter expects (..., 3, H, W) images, got {tuple(images.shape)}")
+        lead = images.shape[:-3]
+        u = torch.rand((3, *lead, 1, 1, 1), generator=generator).to(images)
+        b = 1 + self.brightness * (2 * u[0] - 1)
+        c = 1 + self.contrast * (2 * u[1] - 1)
+        s = 1 + self.saturation * (2 * u[2] - 1)
+        w = torch.tensor([0.299, 0.587, 0.114], dtype=images.dtype, device=images.device).view(3, 1, 1)
+        grey = (images * w).sum(-3, keepdim=True)
+        x = grey + s * (images - grey)
+        mean = x.mean(dim=(-3, -2, -1), keepdim=True)
+        x = (x - mean) * c + mean
+        return (x * b).clamp(0, 1)
+
+    def __repr__(self) -> str:
+        return f"ColourJitter({self.brightness}, {self.contrast}, {self.saturation})"

@@ -19,7 +19,24 @@ from ..results import atomic_write, atomic_write_text
 from ..scenes import get_scene
 from .formats import _hw
 
-DATA_VERSION = "1"
+DATA_VERSION = "2"
+
+#: the modules whose source defines what a synthetic frame looks like (hashed into the cache key)
+_DEFINITION_MODULES = ("scenes", "render", "textures", "camera", "geometry", "data/synthetic")
+
+
+def definition_hash() -> str:
+    """sha256 (16 hex digits) of the source of every module that defines a rendered frame.
+
+    The scene cache is keyed on it, so a changed rig, quad, texture or renderer can never
+    serve stale frames, whether or not anybody bumped :data:`DATA_VERSION`.
+    """
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for name in _DEFINITION_MODULES:
+        h.update(name.encode())
+        h.update((root / f"{name}.py").read_bytes())
+    return h.hexdigest()[:16]
 
 
 def _sha(arrays: dict) -> dict:
@@ -35,37 +52,47 @@ class SyntheticScene(torch.utils.data.Dataset):
     * ``image_size``: an int gives square (H, W) = (s, s) images; a pair gives (H, W).
       ``K`` has the 7-Scenes field of view (f = 585/640 of the width, ~57.5 degrees),
       centred principal point.
-    * ``split``: ``"train"`` (default ``n_seq=4`` sequences of ``frames_per_seq=100``
-      frames) or ``"test"`` (2 x 75). Train sequences are numbered 1..n_train_seq, test
-      sequences follow, so the splits are *different trajectories* through the same
-      region, as in 7-Scenes.
+    * ``split``: ``"train"`` (default ``n_seq=32`` sequences of ``frames_per_seq=150``
+      frames), ``"test"`` (2 x 200) or ``"novel"`` (1 x 200). Train sequences are numbered
+      from 1, test sequences from 1001 and novel ones from 2001 (:data:`FIRST_SEQ`), so train
+      and test are *different recordings* of the same region, as in 7-Scenes, and the test
+      frames do not depend on the size of the training split. The ``novel`` split uses the scene's
+      ``novel_rig``: viewpoints that no training sequence covers (Sattler et al. 2019).
+      Many short training sequences rather than a few long ones: at equal frames, more
+      distinct trajectories cover the region more densely (our choice).
     * ``motion_blur=k`` averages ``k`` renders over the frame's exposure;
       ``light_jitter=a`` scales the light by a seeded factor in [1-a, 1+a] per frame.
-    * Rendered arrays are cached under ``home_dir()/scenes`` with a manifest (renderer
-      version, parameters, sha256 of every array); a stale or corrupt cache warns and
-      is rebuilt.
+    * Rendered arrays are cached under ``home_dir()/scenes`` with a manifest (parameters,
+      :func:`definition_hash` of the source that renders them, sha256 of every array); a
+      stale or corrupt cache warns and is rebuilt.
 
     Attributes: ``images`` (N, 3, H, W), ``depths`` (N, 1, H, W), ``T_wc`` (N, 4, 4), ``t`` (N, 3),
     ``q`` (N, 4), ``seq`` (N,), ``frame`` (N,), ``K`` (3, 3), ``height``, ``width``, ``scene``.
     """
 
-    DEFAULTS = {"train": (4, 100), "test": (2, 75)}
+    DEFAULTS = {"train": (32, 150), "test": (2, 200), "novel": (1, 200)}
+    FIRST_SEQ = {"train": 1, "test": 1001, "novel": 2001}
 
     def __init__(self, name: str, split: str = "train", image_size=64, n_seq: int | None = None,
                  frames_per_seq: int | None = None, seed: int = 0, motion_blur: int = 0,
-                 light_jitter: float = 0.0, supersample: int = 1, augment=None, cache: bool = True,
-                 n_train_seq: int | None = None):
+                 light_jitter: float = 0.0, supersample: int = 1, augment=None, cache: bool = True):
         if split not in self.DEFAULTS:
-            raise ValueError(f"split must be 'train' or 'test', got {split!r}")
+            raise ValueError(f"split must be one of {tuple(self.DEFAULTS)}, got {split!r}")
+        for arg, value in (("image_size", image_size), ("n_seq", n_seq), ("frames_per_seq", frames_per_seq)):
+            values = value if isinstance(value, (tuple, list)) else [value]
+            if value is not None and not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1
+                                             for v in values):
+                raise ValueError(f"SyntheticScene: {arg} must be a positive integer (or a pair for image_size), "
+                                 f"got {value!r}")
         self.scene = get_scene(name)
         self.name, self.split = name, split
         self.height, self.width = _hw(image_size)
         d_seq, d_frames = self.DEFAULTS[split]
         self.n_seq = d_seq if n_seq is None else int(n_seq)
         self.frames_per_seq = d_frames if frames_per_seq is None else int(frames_per_seq)
-        # test sequences are numbered after the train ones (disjoint trajectories)
-        self.n_train_seq = self.DEFAULTS["train"][0] if n_train_seq is None else int(n_train_seq)
-        first = 1 if split == "train" else self.n_train_seq + 1
+        # each split has its own range of sequence numbers (disjoint trajectories), so the
+        # test frames stay the same whatever the size of the training split
+        first = self.FIRST_SEQ[split]
         self.seq_ids = list(range(first, first + self.n_seq))
         self.seed, self.motion_blur, self.light_jitter = seed, int(motion_blur), float(light_jitter)
         self.supersample = int(supersample)
@@ -75,7 +102,7 @@ class SyntheticScene(torch.utils.data.Dataset):
             "name": name, "split": split, "hw": [self.height, self.width], "seq_ids": self.seq_ids,
             "frames_per_seq": self.frames_per_seq, "seed": seed, "motion_blur": self.motion_blur,
             "light_jitter": self.light_jitter, "supersample": self.supersample,
-            "renderer": RENDERER_VERSION, "data": DATA_VERSION,
+            "renderer": RENDERER_VERSION, "data": DATA_VERSION, "definition": definition_hash(),
         }
         arrays = self._load_or_render(cache)
         self.images = torch.from_numpy(arrays["images"]).float().div_(255.0)
@@ -99,9 +126,10 @@ class SyntheticScene(torch.utils.data.Dataset):
         poses, imgs, depths, seqs, frames = [], [], [], [], []
         n = self.frames_per_seq
         light = self.scene.light_for(self.split)
+        rig = self.scene.rig_for(self.split)
         for s in self.seq_ids:
             tau = torch.linspace(0, 1, n)
-            T = self.scene.trajectory(s, n, seed=self.seed, tau=tau)
+            T = self.scene.trajectory(s, n, seed=self.seed, tau=tau, rig=rig)
             time = s + tau  # per-sequence time for moving objects
             g = torch.Generator().manual_seed(zlib.crc32(f"light/{self.name}/{self.seed}/{s}".encode()))
             scale = 1.0 + self.light_jitter * (2 * torch.rand(n, generator=g) - 1)
@@ -112,7 +140,7 @@ class SyntheticScene(torch.utils.data.Dataset):
                 dt = 0.5 / max(n - 1, 1)  # exposure: half a frame interval
                 for k in range(1, self.motion_blur):
                     tk = tau + dt * k / (self.motion_blur - 1)
-                    Tk = self.scene.trajectory(s, n, seed=self.seed, tau=tk)
+                    Tk = self.scene.trajectory(s, n, seed=self.seed, tau=tk, rig=rig)
                     acc += self.scene.render(Tk, self.K, self.height, self.width, time=s + tk, light=light,
                                              light_scale=scale, supersample=self.supersample)[0]
                 rgb = acc / self.motion_blur
