@@ -16,7 +16,9 @@ settings.load_profile("apr")
 @pytest.fixture(autouse=True, scope="session")
 def _smoke_env(tmp_path_factory):
     os.environ["APR_BUDGET"] = "smoke"
-    os.environ.setdefault("APR_RESULTS_DIR", str(tmp_path_factory.mktemp("results")))
+    # always private: the Makefile exports APR_RESULTS_DIR for the book, and tests must never
+    # leave smoke-budget results where the book reads them
+    os.environ["APR_RESULTS_DIR"] = str(tmp_path_factory.mktemp("results"))
     os.environ.setdefault("APR_SMALL_HOME", str(tmp_path_factory.mktemp("apr_home")))
     yield
 
