@@ -69,32 +69,7 @@ def scene_data(scene: str, image_size: int | None = None, **kw):
     return train, test
 
 
-def _describe(obj: Any) -> Any:
-    """A JSON-able description of a dataset, loss or callable, for the run key."""
-    if obj is None or isinstance(obj, (int, float, str, bool)):
-        return obj
-    if isinstance(obj, (list, tuple)):
-        return [_describe(o) for o in obj]
-    if isinstance(obj, dict):
-        return {str(k): _describe(v) for k, v in obj.items()}
-    params = getattr(obj, "params", None)
-    if isinstance(params, dict):
-        return {"type": type(obj).__name__, "params": _describe(params)}
-    if isinstance(obj, torch.utils.data.Dataset) and hasattr(obj, "__len__"):
-        t = getattr(obj, "t", None)  # poses identify a dataset without reading its images
-        if not torch.is_tensor(t):
-            t = torch.stack([torch.as_tensor(obj[i]["t"]) for i in range(len(obj))])
-        digest = hashlib.sha256(t.detach().double().cpu().numpy().tobytes()).hexdigest()[:16]
-        return {"type": type(obj).__name__, "len": len(obj), "poses": digest,
-                "root": str(getattr(obj, "root", "")), "split": getattr(obj, "split", None)}
-    if isinstance(obj, nn.Module):
-        state = {k: v.tolist() for k, v in obj.state_dict().items() if v.numel() <= 16}
-        return {"type": type(obj).__name__, "repr": repr(obj), "state": state}
-    if isinstance(obj, functools.partial):
-        return {"partial": _describe(obj.func), "args": _describe(obj.args), "kw": _describe(obj.keywords)}
-    if callable(obj):
-        return f"{getattr(obj, '__module__', '')}.{getattr(obj, '__qualname__', repr(obj))}"
-    return repr(obj)
+from .runspec import describe as _describe  # noqa: E402 (one description of a run, shared with train.fit)
 
 
 @dataclass

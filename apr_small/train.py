@@ -8,10 +8,17 @@ dicts (``image``, ``t``, ``q``, ...; see :mod:`apr_small.data`):
   :class:`~apr_small.losses.HomoscedasticLoss`) are trained too, without weight decay;
 * a per-epoch learning-rate schedule (``"cosine"``, ``"step"`` or ``None``);
 * validation each epoch (median errors, :func:`apr_small.evaluate.evaluate`);
-* checkpoints written atomically after every epoch; a run that is interrupted and
-  started again with the same arguments resumes and ends with bit-identical weights.
-  A finished run is not trained again: calling :func:`fit` with the same arguments
-  and ``checkpoint_dir`` loads the weights and returns the stored :class:`History`;
+* checkpoints written atomically after every epoch, with a sha256 of their bytes that is
+  checked when they are read; a run that is interrupted and started again with the same
+  arguments resumes and ends with bit-identical weights. A finished run is not trained
+  again: calling :func:`fit` with the same arguments and ``checkpoint_dir`` loads the
+  weights and returns the stored :class:`History`. "The same arguments" is the run's
+  description (:mod:`apr_small.runspec`): the datasets, the loss with its settings,
+  ``augment``, ``input_fn``, ``grad_clip`` and every other argument that changes the result;
+  a checkpoint of another run is refused, naming what differs;
+* divergence is caught: a non-finite loss, prediction or weight, or degenerate validation
+  predictions, raise :class:`TrainingDiverged` (epoch, step, loss) and the last good
+  checkpoint is kept;
 * multi-process data parallel training (DDP) when started by ``torchrun`` (the
   ``WORLD_SIZE`` environment variable) or with ``distributed=True``.
 
@@ -25,10 +32,12 @@ by ``time_budget_s`` stop after a wall-clock time and are not reproducible.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import math
 import os
 import random
+import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -41,10 +50,23 @@ from torch.utils.data import DataLoader, Dataset
 
 from .config import by_budget
 from .results import atomic_write
+from .runspec import describe, spec_diff, spec_digest
 
-__all__ = ["History", "fit", "param_groups", "save_checkpoint", "load_checkpoint", "CHECKPOINT_NAME"]
+__all__ = ["History", "fit", "param_groups", "save_checkpoint", "load_checkpoint", "CHECKPOINT_NAME",
+           "CheckpointError", "TrainingDiverged"]
 
 CHECKPOINT_NAME = "last.pt"
+_MAGIC = "APR-SMALL-CHECKPOINT"
+_FORMAT = 2
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used: unreadable, corrupt, or of another run. The message
+    names the file and what to do (delete it, or pass ``resume=False``)."""
+
+
+class TrainingDiverged(FloatingPointError):
+    """Training produced a non-finite loss, prediction or weight (or degenerate predictions)."""
 
 
 @dataclass
@@ -153,22 +175,135 @@ def _set_rng_state(state: dict) -> None:
 
 
 def save_checkpoint(path: str | Path, state: dict) -> Path:
-    """``torch.save`` the checkpoint ``state`` to ``path`` atomically (:func:`apr_small.results.atomic_write`)."""
-    return atomic_write(path, lambda f: torch.save(state, f))
+    """Save the checkpoint ``state`` to ``path`` atomically (:func:`apr_small.results.atomic_write`).
+
+    File format (ours): one header line ``APR-SMALL-CHECKPOINT 2 sha256=<hex> bytes=<n>``
+    followed by the ``n`` bytes of ``torch.save(state)``; :func:`load_checkpoint` checks
+    both, since torch's zip reader does not check CRCs and would load flipped bytes.
+    """
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    body = buf.getbuffer()
+    header = f"{_MAGIC} {_FORMAT} sha256={hashlib.sha256(body).hexdigest()} bytes={len(body)}\n".encode()
+
+    def write(f):
+        f.write(header)
+        f.write(body)
+
+    return atomic_write(path, write)
+
+
+def _checkpoint_body(data: bytes) -> tuple[memoryview | None, str | None]:
+    """The torch bytes of a checkpoint file and ``None``, or ``None`` and what is wrong with it."""
+    if not data:
+        return None, "the file is empty (0 bytes)"
+    if data[:2] == b"PK":
+        return None, "it has no checksum (written by torch.save or by an older apr_small)"
+    end = data.find(b"\n", 0, 256)
+    fields = data[:end].decode("ascii", "replace").split() if end > 0 else []
+    if len(fields) != 4 or fields[0] != _MAGIC or not fields[2].startswith("sha256=") \
+            or not fields[3].startswith("bytes=") or not fields[3][6:].isdigit():
+        return None, "it is not a checkpoint of apr_small.train (no valid header line)"
+    if fields[1] != str(_FORMAT):
+        return None, f"it has checkpoint format {fields[1]}, this version reads format {_FORMAT}"
+    body = memoryview(data)[end + 1:]
+    if len(body) != int(fields[3][6:]):
+        return None, f"it is truncated or extended ({len(body)} bytes instead of {fields[3][6:]})"
+    if hashlib.sha256(body).hexdigest() != fields[2][7:]:
+        return None, "its sha256 does not match the one recorded when it was written (the bytes are corrupt)"
+    return body, None
 
 
 def load_checkpoint(path: str | Path, map_location="cpu") -> dict:
-    """Load a checkpoint written by :func:`fit` (``weights_only=True``: tensors and plain types only)."""
+    """Load a checkpoint written by :func:`save_checkpoint`, after checking its size and sha256.
+
+    Only tensors and plain types are unpickled (``weights_only=True``). A missing file raises
+    ``FileNotFoundError``; an empty, truncated, corrupt or foreign one raises
+    :class:`CheckpointError` naming the file and what to do.
+    """
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no checkpoint at {path}")
-    return torch.load(path, map_location=map_location, weights_only=True)
+    try:
+        body, problem = _checkpoint_body(path.read_bytes())
+    except OSError as err:
+        body, problem = None, f"it cannot be read ({err.strerror or err})"
+    if body is not None:
+        try:
+            return torch.load(io.BytesIO(body), map_location=map_location, weights_only=True)
+        except Exception as err:  # noqa: BLE001 (torch raises many types; its advice is not ours)
+            problem = f"torch cannot unpickle it ({type(err).__name__})"
+    raise CheckpointError(f"checkpoint {path} cannot be used: {problem}. Delete it, or pass resume=False "
+                          "to start the run afresh.")
 
 
-def _fingerprint(model: nn.Module, cfg: dict) -> str:
-    shapes = [(k, tuple(v.shape)) for k, v in model.state_dict().items()]
-    blob = json.dumps({"cfg": cfg, "model": type(model).__name__, "shapes": shapes}, sort_keys=True, default=str)
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+def _run_spec(model: nn.Module, **parts) -> dict:
+    """The description of a run that decides whether a checkpoint may be resumed (:mod:`apr_small.runspec`)."""
+    shapes = [[k, list(v.shape)] for k, v in model.state_dict().items()]
+    spec = {"model": {"type": type(model).__name__, "repr": repr(model), "shapes": shapes}}
+    spec.update({k: describe(v) for k, v in parts.items()})
+    return spec
+
+
+def _short(value, n: int = 100) -> str:
+    text = json.dumps(value, sort_keys=True, default=str)
+    return text if len(text) <= n else text[: n - 3] + "..."
+
+
+def _refuse_other_run(path: Path, stored: dict, spec: dict) -> None:
+    diffs = spec_diff(stored, spec) if stored else []
+    what = "; ".join(f"{k} (checkpoint: {_short(a)}, now: {_short(b)})" for k, a, b in diffs[:4])
+    more = f"; and {len(diffs) - 4} more" if len(diffs) > 4 else ""
+    raise CheckpointError(f"checkpoint {path} belongs to a different run: "
+                          f"{what or 'other arguments or model'}{more}. Delete it, or pass resume=False.")
+
+
+def _check_writable(folder: Path) -> None:
+    """Create ``folder`` and a file in it, so a read-only place is reported before training."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as err:
+        raise type(err)(err.errno, f"fit: cannot write checkpoints into {folder} ({err.strerror or err}); "
+                        "pass another checkpoint_dir (runs of apr_small.experiments are kept under "
+                        "$APR_SMALL_HOME/runs)") from None
+
+
+def _set_epoch(obj, epoch: int, _seen=None) -> None:
+    """Call ``set_epoch(epoch)`` on ``obj`` and on the augmentations and base datasets it holds."""
+    _seen = set() if _seen is None else _seen
+    if obj is None or id(obj) in _seen:
+        return
+    _seen.add(id(obj))
+    if callable(getattr(obj, "set_epoch", None)):
+        obj.set_epoch(epoch)
+    for name in ("augment", "base", "dataset"):
+        _set_epoch(getattr(obj, name, None), epoch, _seen)
+    for child in getattr(obj, "datasets", None) or ():
+        _set_epoch(child, epoch, _seen)
+
+
+def _nonfinite(tensors) -> bool:
+    flags = [torch.isfinite(t).all() for t in tensors if torch.is_tensor(t) and t.is_floating_point()]
+    return bool(flags) and not bool(torch.stack(flags).all())
+
+
+def _bad_weights(*modules) -> str | None:
+    for module in modules:
+        if isinstance(module, nn.Module):
+            for name, t in list(module.named_parameters()) + list(module.named_buffers()):
+                if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+                    return f"{type(module).__name__}.{name} is not finite"
+    return None
+
+
+def _bad_predictions(p: dict) -> str | None:
+    if not (torch.isfinite(p["t_pred"]).all() and torch.isfinite(p["q_pred"]).all()):
+        return "the validation predictions are not finite"
+    if bool((p["q_pred"].norm(dim=-1) < 1e-6).any()):
+        return "a predicted quaternion has (near) zero norm"
+    return None
 
 
 class _Cosine:
@@ -190,8 +325,9 @@ class _Step(nn.Module):
         self.loss_fn = loss_fn  # registered as a submodule when it is an nn.Module
         self.input_fn = input_fn
 
-    def forward(self, batch: dict) -> torch.Tensor:
-        return self.loss_fn(self.model(self.input_fn(batch)), batch)
+    def forward(self, batch: dict) -> tuple[torch.Tensor, Any]:
+        pred = self.model(self.input_fn(batch))
+        return self.loss_fn(pred, batch), pred
 
 
 def _loss_scalars(loss_fn) -> tuple[float | None, float | None]:
@@ -244,14 +380,27 @@ def fit(
     ``num_workers=0``; the last incomplete batch is dropped when the set is larger than a batch.
     augment: ``augment(images (B, C, H, W), generator) -> images``, applied to
     ``batch["image"]`` in training only. input_fn: ``input_fn(batch) -> model input``
-    (default ``batch["image"]``). checkpoint_dir: where ``last.pt`` is written after every
-    epoch (only by rank 0); with ``resume=True`` an existing checkpoint of the *same* run
-    (same arguments and model shapes) is continued, a different one raises ``ValueError``.
+    (default ``batch["image"]``). Objects with a ``set_epoch`` method (``augment``, the
+    training set, its ``augment`` such as :class:`apr_small.data.Augment`, and its ``base``)
+    get ``set_epoch(e)`` (0-based) at the start of every epoch.
+    checkpoint_dir: where ``last.pt`` is written after every epoch (only by rank 0); it is
+    checked to be writable before training starts. With ``resume=True`` an existing
+    checkpoint of the *same* run (the description of :mod:`apr_small.runspec`: datasets,
+    loss and its settings, ``augment``, ``input_fn``, the model's type, repr and shapes, and
+    the arguments ``epochs, time_budget_s, lr, backbone_lr, weight_decay, batch_size, seed,
+    schedule, grad_clip, val_every`` and the world size) is continued; a different, corrupt or
+    unreadable one raises :class:`CheckpointError` (a ``ValueError``) naming the file.
+    ``device``, ``progress``, ``val_batch_size`` and ``callback`` are not part of the run.
     callback: ``callback(epoch, history)`` after each epoch (after the checkpoint).
+    Divergence: a non-finite loss or prediction at a step, non-finite weights at the end
+    of an epoch, or non-finite or zero-norm quaternion validation predictions raise
+    :class:`TrainingDiverged` ("training diverged at epoch E, step S (loss = ...); lower
+    the learning rate"); E counts from 1 as in ``History.epoch``, S from 1 within the
+    epoch. Nothing is written for that epoch, so the last good checkpoint is kept.
     distributed: ``None`` = use DDP when ``WORLD_SIZE > 1``; the process group is
     created (gloo on CPU, nccl on CUDA) when it does not exist and destroyed again at the end.
     """
-    from .evaluate import evaluate  # local import: evaluate imports nothing from here
+    from .evaluate import pose_metrics, predict  # local import: evaluate imports nothing from here
     from .losses import HomoscedasticLoss
 
     if epochs is None:
@@ -297,15 +446,18 @@ def fit(
 
     cfg = dict(epochs=epochs, time_budget_s=time_budget_s, lr=lr, backbone_lr=backbone_lr,
                weight_decay=weight_decay, batch_size=batch_size, seed=seed, schedule=schedule,
-               n_train=len(train_set), world=world, loss=type(loss_fn).__name__)
-    fingerprint = _fingerprint(model, cfg)
+               world=world, grad_clip=grad_clip, val_every=val_every)
+    spec = _run_spec(model, train=train_set, val=val_set, loss=loss_fn, augment=augment,
+                     input_fn=None if input_fn is _default_input else input_fn, **cfg)
+    spec_json = json.dumps(spec, sort_keys=True, default=str)
+    fingerprint = spec_digest(spec)
     history, start = History(), 0
     ckpt_path = Path(checkpoint_dir) / CHECKPOINT_NAME if checkpoint_dir is not None else None
+    good_epoch = None  # the epoch of the last checkpoint written or read (kept when training diverges)
     if ckpt_path is not None and resume and ckpt_path.exists():
         state = load_checkpoint(ckpt_path, map_location=device)
         if state.get("fingerprint") != fingerprint:
-            raise ValueError(f"checkpoint {ckpt_path} belongs to a different run (other arguments or model); "
-                             "delete it or pass resume=False")
+            _refuse_other_run(ckpt_path, json.loads(state.get("spec", "{}")), json.loads(spec_json))
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         if scheduler is not None and state.get("scheduler") is not None:
@@ -313,8 +465,16 @@ def fit(
         if isinstance(loss_fn, nn.Module) and state.get("loss") is not None:
             loss_fn.load_state_dict(state["loss"])
         history = History.from_dict(state["history"])
-        start = int(state["epoch"])
+        start = good_epoch = int(state["epoch"])
         _set_rng_state(state["rng"])
+
+    def diverged(epoch1: int, step: int, loss_value: float, what: str):
+        kept = ""
+        if ckpt_path is not None:
+            kept = (f" The last good checkpoint (epoch {good_epoch}) is kept: {ckpt_path}." if good_epoch
+                    else " No checkpoint had been written.")
+        return TrainingDiverged(f"training diverged at epoch {epoch1}, step {step} (loss = {loss_value:.6g}); "
+                                f"lower the learning rate (lr = {lr:g}) or set grad_clip. Cause: {what}.{kept}")
 
     step_module: nn.Module = _Step(model, loss_fn, input_fn)
     if distributed:
@@ -328,9 +488,13 @@ def fit(
                disable=(not progress) or rank != 0, leave=True)
     elapsed = history.time_s[-1] if history.time_s else 0.0
     epoch = start
+    if ckpt_path is not None and rank == 0 and epoch < epochs and (time_budget_s is None or elapsed < time_budget_s):
+        _check_writable(ckpt_path.parent)  # before training, not after the first epoch
     try:
         while epoch < epochs and (time_budget_s is None or elapsed < time_budget_s):
             t0 = time.perf_counter()
+            _set_epoch(train_set, epoch)  # e.g. Augment: other crops every epoch
+            _set_epoch(augment, epoch)
             es = _epoch_seed(seed, epoch)
             torch.manual_seed(es)
             gen = torch.Generator().manual_seed(es)
@@ -353,13 +517,21 @@ def fit(
                                     num_workers=0, drop_last=drop_last)
             model.train()
             total, count = torch.zeros((), dtype=torch.float64), 0
-            for batch in loader:
+            step = 0
+            for step, batch in enumerate(loader, start=1):
                 batch = _to(batch, device)
                 if augment is not None:
                     batch["image"] = augment(batch["image"], aug_gen)
-                value = step_module(batch)
-                if not torch.isfinite(value):
-                    raise FloatingPointError(f"fit: non-finite loss {value.item()} at epoch {epoch}")
+                value, pred = step_module(batch)
+                bad = torch.tensor(float(_nonfinite([value, *(pred.values() if isinstance(pred, dict) else [pred])])),
+                                   device=device)
+                if distributed:  # every rank stops at the same step
+                    import torch.distributed as dist
+
+                    dist.all_reduce(bad, op=dist.ReduceOp.MAX)
+                if bad.item():
+                    raise diverged(epoch + 1, step, float(value.detach()),
+                                   "the loss or the predictions are not finite")
                 optimizer.zero_grad(set_to_none=True)
                 value.backward()
                 if grad_clip is not None:
@@ -377,10 +549,25 @@ def fit(
             if scheduler is not None:
                 scheduler.step()
             epoch += 1
+            problem = _bad_weights(model, loss_fn)  # the same on every rank (identical weights)
+            if problem is not None:
+                raise diverged(epoch, step, train_loss, problem)
             val = None
-            if val_set is not None and (epoch % val_every == 0 or epoch == epochs) and rank == 0:
-                m = evaluate(model, val_set, batch_size=val_batch_size, device=device, input_fn=input_fn)
-                val = {k: v for k, v in m.items() if isinstance(v, (int, float))}
+            if val_set is not None and (epoch % val_every == 0 or epoch == epochs):
+                if rank == 0:
+                    p = predict(model, val_set, batch_size=val_batch_size, device=device, input_fn=input_fn)
+                    problem = _bad_predictions(p)
+                if distributed:
+                    import torch.distributed as dist
+
+                    flag = torch.tensor(float(problem is not None), device=device)
+                    dist.broadcast(flag, 0)
+                    problem = problem or ("rank 0's validation predictions are degenerate" if flag.item() else None)
+                if problem is not None:
+                    raise diverged(epoch, step, train_loss, problem)
+                if rank == 0:
+                    m = pose_metrics(p["t_pred"], p["q_pred"], p["t_true"], p["q_true"])
+                    val = {k: v for k, v in m.items() if isinstance(v, (int, float))}
             elapsed += time.perf_counter() - t0
             s_t, s_q = _loss_scalars(loss_fn)
             history.epoch.append(epoch)
@@ -392,8 +579,9 @@ def fit(
             history.time_s.append(elapsed)
             if ckpt_path is not None and rank == 0:
                 save_checkpoint(ckpt_path, {
-                    "format": 1,
+                    "format": _FORMAT,
                     "fingerprint": fingerprint,
+                    "spec": spec_json,
                     "config": {k: v for k, v in cfg.items() if v is not None},
                     "epoch": epoch,
                     "model": model.state_dict(),
@@ -403,6 +591,7 @@ def fit(
                     "history": history.as_dict(),
                     "rng": _rng_state(),
                 })
+                good_epoch = epoch
             postfix = {"loss": f"{train_loss:.4f}"}
             if val is not None and "median_t_m" in val:
                 postfix.update(t=f"{val['median_t_m']:.3f}m", r=f"{val['median_r_deg']:.2f}deg")

@@ -1,0 +1,188 @@
+"""The description of a run: one JSON-able value that says what determines a training result.
+
+:func:`describe` turns the ingredients of a run (datasets, the loss with its settings,
+callables such as ``augment`` or ``input_fn``, keyword arguments) into plain JSON types, and
+:func:`spec_digest` hashes such a description. Two places use them, so that they cannot
+disagree about what "the same run" means:
+
+* :func:`apr_small.train.fit` stores the description in its checkpoint and refuses to
+  resume a checkpoint whose description differs (naming the entries that differ);
+* :func:`apr_small.experiments.train_and_evaluate` hashes it into the run key that names
+  the run's checkpoint folder.
+
+Rules (our choices):
+
+* plain values (``None``, numbers, strings, lists, dicts, paths) describe themselves;
+  tensors and arrays of at most 16 numbers by their values, larger ones by dtype, shape and
+  the sha256 of their bytes;
+* an object with a ``params`` dict (e.g. :class:`apr_small.data.SyntheticScene`) is
+  described by its type and ``params``, plus its ``augment`` where it has one;
+* another dataset by its type, length, a digest of its poses ``t`` (or of its ``base``
+  dataset, e.g. :class:`apr_small.data.SequenceDataset`), and its public attributes that
+  are plain values, small tensors, datasets or callables (``root``, ``split``, ``height``,
+  ``augment``...). Lists of records are skipped (the poses digest covers them);
+* an ``nn.Module`` (a loss) by its type, ``repr``, public plain attributes, tensors of its
+  state (values or digest) and which parameters are trained (``requires_grad``);
+* a Python function by its qualified name, a digest of its compiled code, its default
+  arguments and the values it closes over (so two lambdas with other constants differ);
+  global variables it reads are *not* described; a ``functools.partial`` by its function
+  and arguments; a bound method by its object and name;
+* any other object by its type and public plain attributes. An object with a
+  ``set_epoch`` method (:class:`apr_small.data.Augment`) holds its ``epoch`` for the
+  training engine, which sets it every epoch: that attribute is state, not a setting,
+  and is left out.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import re
+import types
+from pathlib import PurePath
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+__all__ = ["describe", "spec_digest", "spec_diff"]
+
+_SMALL = 16  # tensors with at most this many numbers are described by their values
+
+
+def spec_digest(description: Any, length: int = 16) -> str:
+    """sha256 (hex, first ``length`` characters) of a description, as canonical JSON."""
+    blob = json.dumps(description, sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:length]
+
+
+def spec_diff(old: Any, new: Any, prefix: str = "") -> list[tuple[str, Any, Any]]:
+    """Where two descriptions differ: ``(dotted path, old value, new value)`` of each differing
+    leaf, sorted by path (dicts are compared key by key, other values as a whole)."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        out = []
+        for k in sorted(set(old) | set(new)):
+            out += spec_diff(old.get(k), new.get(k), f"{prefix}.{k}" if prefix else str(k))
+        return out
+    return [] if old == new else [(prefix, old, new)]
+
+
+def describe(obj: Any) -> Any:
+    """A JSON-able description of ``obj`` (dataset, loss, callable, settings) for run keys.
+
+    Equal descriptions mean the same ingredients of a run under the rules of this module;
+    the description never contains memory addresses, so it is the same in every process.
+    """
+    return _describe(obj, ())
+
+
+def _tensor(t: torch.Tensor) -> Any:
+    t = t.detach().cpu()
+    if t.numel() <= _SMALL:
+        return t.tolist()
+    data = t.contiguous().numpy().tobytes() if t.dtype != torch.bfloat16 else t.float().numpy().tobytes()
+    return {"dtype": str(t.dtype), "shape": list(t.shape), "sha256": hashlib.sha256(data).hexdigest()[:16]}
+
+
+def _plain(v: Any) -> bool:
+    return v is None or isinstance(v, (bool, int, float, str, PurePath))
+
+
+def _code_digest(code: types.CodeType) -> str:
+    h = hashlib.sha256(code.co_code)
+    h.update(repr(code.co_names).encode())
+    for c in code.co_consts:
+        if isinstance(c, types.CodeType):
+            h.update(_code_digest(c).encode())
+        elif isinstance(c, frozenset):  # its repr's order depends on the hash seed
+            h.update(repr(sorted(map(repr, c))).encode())
+        else:
+            h.update(repr(c).encode())
+    return h.hexdigest()[:16]
+
+
+def _qualname(obj: Any) -> str:
+    return f"{getattr(obj, '__module__', '')}.{getattr(obj, '__qualname__', getattr(obj, '__name__', '?'))}"
+
+
+def _attrs(obj: Any, seen: tuple) -> dict:
+    """Public attributes of ``obj`` that are plain values, small lists, tensors, datasets or callables."""
+    out = {}
+    skip_epoch = callable(getattr(obj, "set_epoch", None))
+    for k, v in sorted(vars(obj).items()):
+        if k.startswith("_") or (skip_epoch and k == "epoch") or (isinstance(obj, nn.Module) and k == "training"):
+            continue
+        if _plain(v) or torch.is_tensor(v) or isinstance(v, (np.ndarray, np.generic)):
+            out[k] = _describe(v, seen)
+        elif isinstance(v, (list, tuple)) and len(v) <= _SMALL and all(_plain(x) for x in v):
+            out[k] = _describe(v, seen)
+        elif isinstance(v, (torch.utils.data.Dataset, nn.Module, functools.partial)) or callable(v):
+            out[k] = _describe(v, seen)
+    return out
+
+
+def _dataset(obj: torch.utils.data.Dataset, seen: tuple) -> dict:
+    d: dict = {"type": _qualname(type(obj)), "len": len(obj) if hasattr(obj, "__len__") else None}
+    t = getattr(obj, "t", None)  # poses identify a dataset without reading its images
+    if torch.is_tensor(t):
+        d["poses"] = _tensor(t.double())
+    elif getattr(obj, "base", None) is None and d["len"] is not None:
+        d["poses"] = _tensor(torch.stack([torch.as_tensor(obj[i]["t"]).double() for i in range(len(obj))]))
+    d.update(_attrs(obj, seen))
+    return d
+
+
+def _describe(obj: Any, seen: tuple) -> Any:
+    if _plain(obj):
+        return str(obj) if isinstance(obj, PurePath) else obj
+    if isinstance(obj, (list, tuple)):
+        return [_describe(o, seen) for o in obj]
+    if isinstance(obj, dict):
+        return {str(k): _describe(v, seen) for k, v in obj.items()}
+    if torch.is_tensor(obj):
+        return _tensor(obj)
+    if isinstance(obj, np.ndarray):
+        return _tensor(torch.from_numpy(np.ascontiguousarray(obj)))
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if id(obj) in seen:  # a cycle (a function closing over itself, a dataset holding itself)
+        return {"cycle": _qualname(type(obj))}
+    seen = seen + (id(obj),)
+    params = getattr(obj, "params", None)
+    if isinstance(params, dict):
+        d = {"type": type(obj).__name__, "params": _describe(params, seen)}
+        if getattr(obj, "augment", None) is not None:
+            d["augment"] = _describe(obj.augment, seen)
+        return d
+    if isinstance(obj, torch.utils.data.Dataset):
+        return _dataset(obj, seen)
+    if isinstance(obj, nn.Module):
+        return {"type": _qualname(type(obj)), "repr": repr(obj), "attrs": _attrs(obj, seen),
+                "state": {k: _tensor(v) for k, v in obj.state_dict().items()},
+                "trained": [k for k, p in obj.named_parameters() if p.requires_grad]}
+    if isinstance(obj, functools.partial):
+        return {"partial": _describe(obj.func, seen), "args": _describe(obj.args, seen),
+                "kw": _describe(obj.keywords, seen)}
+    if isinstance(obj, types.FunctionType):
+        closure = [c.cell_contents for c in obj.__closure__ or () if _cell_filled(c)]
+        return {"function": _qualname(obj), "code": _code_digest(obj.__code__),
+                "defaults": _describe(obj.__defaults__, seen), "kwdefaults": _describe(obj.__kwdefaults__, seen),
+                "closure": _describe(closure, seen)}
+    if isinstance(obj, types.MethodType):
+        return {"method": obj.__func__.__name__, "of": _describe(obj.__self__, seen),
+                "function": _describe(obj.__func__, seen)}
+    if isinstance(obj, (type, types.BuiltinFunctionType, types.ModuleType)):
+        return _qualname(obj) if not isinstance(obj, types.ModuleType) else obj.__name__
+    if hasattr(obj, "__dict__"):
+        return {"type": _qualname(type(obj)), "attrs": _attrs(obj, seen)}
+    return re.sub(r" at 0x[0-9a-fA-F]+", "", repr(obj))
+
+
+def _cell_filled(cell) -> bool:
+    try:
+        cell.cell_contents  # noqa: B018
+    except ValueError:  # an empty cell (a variable not yet assigned)
+        return False
+    return True
