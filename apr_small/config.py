@@ -8,6 +8,9 @@
 
 ``APR_SMALL_HOME`` (default ``~/.cache/apr_small``) holds data and caches;
 ``APR_RESULTS_DIR`` (default ``<repo>/_build/results``) holds the JSON of every run.
+A variable that is set but empty (or only white space) counts as unset, so
+``APR_SMALL_HOME=""`` means the default folder, not the current directory; a leading
+``~`` is expanded.
 """
 
 from __future__ import annotations
@@ -24,9 +27,15 @@ BUDGETS = ("smoke", "book", "full")
 T = TypeVar("T")
 
 
+def _env(name: str) -> str | None:
+    """The value of the environment variable ``name``, stripped; ``None`` when unset or empty."""
+    value = os.environ.get(name, "").strip()
+    return value or None
+
+
 def budget() -> str:
-    """The active budget name, read from ``APR_BUDGET`` (default ``"book"``)."""
-    name = os.environ.get("APR_BUDGET", "book").strip().lower()
+    """The active budget name, read from ``APR_BUDGET`` (default ``"book"``, also when empty)."""
+    name = (_env("APR_BUDGET") or "book").lower()
     if name not in BUDGETS:
         raise ValueError(f"APR_BUDGET={name!r} is not one of {BUDGETS}")
     return name
@@ -50,16 +59,17 @@ def repo_root() -> Path | None:
 
 def home_dir() -> Path:
     """Data and cache folder: ``$APR_SMALL_HOME`` or ``~/.cache/apr_small`` (created)."""
-    path = Path(os.environ.get("APR_SMALL_HOME", Path.home() / ".cache" / "apr_small"))
+    env = _env("APR_SMALL_HOME")
+    path = Path(env).expanduser() if env else Path.home() / ".cache" / "apr_small"
     path.mkdir(parents=True, exist_ok=True)
     return path
 
 
 def results_dir() -> Path:
     """Folder of run results: ``$APR_RESULTS_DIR`` or ``<repo>/_build/results`` (created)."""
-    env = os.environ.get("APR_RESULTS_DIR")
+    env = _env("APR_RESULTS_DIR")
     if env:
-        path = Path(env)
+        path = Path(env).expanduser()
     else:
         root = repo_root()
         path = (root if root is not None else Path.cwd()) / "_build" / "results"

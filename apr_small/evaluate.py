@@ -113,7 +113,9 @@ def record_run(name: str, metrics: dict, config: dict | None = None, history=Non
     Per-frame errors are kept; the predictions ``t_pred``/``q_pred`` only with
     ``keep_predictions=True``; floats are rounded to ``digits`` significant digits.
     ``history`` (a :class:`apr_small.train.History` or a dict) is stored as ``metrics["history"]``.
-    Returns the path written.
+    A NaN or infinite metric is saved as JSON ``null`` (and reads back as ``None``): JSON has
+    no NaN, and the string ``"nan"`` that was written before read back as text, which
+    compares and sorts silently wrong. Returns the path written.
     """
     m = dict(metrics)
     if not keep_predictions:

@@ -364,22 +364,41 @@ def transform_points(T, X) -> torch.Tensor:
 # ----------------------------------------------------------------------------- errors
 
 
-def translation_error(t_hat, t) -> torch.Tensor:
-    """Translation error ``||t_hat - t||_2`` (...) in the units of ``t`` (metres)."""
+def _same_shape(a: torch.Tensor, b: torch.Tensor, names: str, broadcast: bool) -> None:
+    """Errors compare frame by frame: the shapes must be equal, or one side a single pose
+    (no leading dims), unless ``broadcast=True`` (our rule: (1, 3) against (5, 3) is refused)."""
+    if not broadcast and a.shape != b.shape and a.dim() > 1 and b.dim() > 1:
+        raise ValueError(f"{names} must have the same shape (one prediction per true pose) or be a "
+                         f"single pose, got {tuple(a.shape)} and {tuple(b.shape)}; pass broadcast=True "
+                         "to broadcast on purpose, e.g. (N, 1, .) against (1, M, .) for all pairs")
+
+
+def translation_error(t_hat, t, broadcast: bool = False) -> torch.Tensor:
+    """Translation error ``||t_hat - t||_2`` (...) in the units of ``t`` (metres).
+
+    ``t_hat`` and ``t`` (..., 3) must have the same shape, or one of them be a single
+    position (3,) compared with every other; with ``broadcast=True`` their leading dims
+    broadcast (e.g. (N, 1, 3) against (1, M, 3) gives all N x M pairs). A wrong shape raises
+    ``ValueError`` naming both shapes.
+    """
     t_hat = _check(t_hat, (3,), "t_hat")
     t = _check(t, (3,), "t")
+    _same_shape(t_hat, t, "t_hat and t", broadcast)
     return (t_hat - t).norm(dim=-1)
 
 
-def rotation_error_deg(q_hat, q) -> torch.Tensor:
+def rotation_error_deg(q_hat, q, broadcast: bool = False) -> torch.Tensor:
     """Rotation error in degrees (...): ``2 * acos(clip(|<q_hat, q>|, 0, 1))``.
 
     Both quaternions are normalised first. Computed as the angle of the relative
     rotation ``q_hat^* ⊗ q``, ``2 * atan2(||v_rel||, |w_rel|)``, which equals the
     formula above (``w_rel = <q_hat, q>``) and keeps full precision near zero.
+    ``q_hat`` and ``q`` (..., 4): the same shape, or one a single quaternion (4,), unless
+    ``broadcast=True`` (as for :func:`translation_error`).
     """
     q_hat = quat_normalize(_check(q_hat, (4,), "q_hat"), canonical=False)
     q = quat_normalize(_check(q, (4,), "q"), canonical=False)
+    _same_shape(q_hat, q, "q_hat and q", broadcast)
     rel = _hamilton(quat_conj(q_hat), q)
     return torch.rad2deg(2.0 * torch.atan2(_safe_norm(rel[..., 1:]), rel[..., 0].abs()))
 

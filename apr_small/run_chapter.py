@@ -14,7 +14,7 @@ import sys
 import time
 from pathlib import Path
 
-from .config import BUDGETS
+from .config import BUDGETS, budget
 
 
 def toc_files(root: Path) -> list[str]:
@@ -64,9 +64,15 @@ def execute(path: Path, out_dir: Path, timeout: int = 900) -> float:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("chapters", nargs="+", type=Path)
-    parser.add_argument("--budget", choices=BUDGETS, default=os.environ.get("APR_BUDGET", "book"))
+    parser.add_argument("--budget", choices=BUDGETS, default=None,
+                        help="default: $APR_BUDGET, or book when it is unset or empty")
     parser.add_argument("--out", type=Path, default=Path("_build/executed"))
     args = parser.parse_args(argv)
+    if args.budget is None:  # argparse checks choices only for given values, not for defaults
+        try:
+            args.budget = budget()
+        except ValueError as err:
+            parser.error(str(err))
     os.environ["APR_BUDGET"] = args.budget
     total = 0.0
     for chapter in args.chapters:

@@ -1,0 +1,80 @@
+"""Small ways to get silently wrong results: empty environment variables, an unchecked budget,
+broadcast pose errors, NaN metrics in JSON, and the one description of a run (issue 11)."""
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from apr_small import config, experiments, run_chapter, runspec
+from apr_small.evaluate import record_run
+from apr_small.geometry import rotation_error_deg, translation_error
+from apr_small.results import load_result, save_result
+
+
+def test_empty_environment_variables_mean_the_defaults(tmp_path, monkeypatch):
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("APR_SMALL_HOME", "")
+    assert config.home_dir() == tmp_path / ".cache" / "apr_small"
+    monkeypatch.setenv("APR_SMALL_HOME", "  ")
+    assert config.home_dir() == tmp_path / ".cache" / "apr_small"
+    monkeypatch.setenv("APR_SMALL_HOME", "~/elsewhere")
+    assert config.home_dir() == tmp_path / "elsewhere"
+    monkeypatch.setenv("APR_BUDGET", "")
+    assert config.budget() == "book"
+    monkeypatch.setenv("APR_BUDGET", " Smoke ")
+    assert config.budget() == "smoke"
+
+
+def test_run_chapter_validates_a_budget_from_the_environment(monkeypatch, capsys):
+    ran = []
+    monkeypatch.setattr(run_chapter, "execute", lambda path, out: ran.append(path) or 0.0)
+    monkeypatch.setenv("APR_BUDGET", "bogus")
+    with pytest.raises(SystemExit) as err:
+        run_chapter.main(["chapters/01_rotations.md"])
+    assert err.value.code == 2 and ran == [] and "APR_BUDGET='bogus'" in capsys.readouterr().err
+    monkeypatch.setenv("APR_BUDGET", "")  # empty: the default
+    assert run_chapter.main(["chapters/01_rotations.md"]) == 0 and ran == [Path("chapters/01_rotations.md")]
+    assert "APR_BUDGET=book" in capsys.readouterr().out
+
+
+def test_pose_errors_do_not_broadcast_silently():
+    t5, q5 = torch.randn(5, 3), torch.nn.functional.normalize(torch.randn(5, 4), dim=-1)
+    with pytest.raises(ValueError, match=r"t_hat and t must have the same shape .* got \(1, 3\) and \(5, 3\)"):
+        translation_error(t5[:1], t5)
+    with pytest.raises(ValueError, match=r"q_hat and q must have the same shape .* got \(5, 4\) and \(2, 4\)"):
+        rotation_error_deg(q5, q5[:2])
+    # allowed: equal shapes, a single reference pose, and broadcasting on purpose
+    assert translation_error(t5, t5[0]).shape == (5,) and rotation_error_deg(q5[0], q5).shape == (5,)
+    pairs = translation_error(t5[:, None], t5[None, :], broadcast=True)
+    torch.testing.assert_close(pairs, torch.cdist(t5, t5), atol=1e-5, rtol=0)
+    assert rotation_error_deg(q5[:, None], q5[None, :], broadcast=True).shape == (5, 5)
+
+
+def test_nan_metrics_are_saved_as_json_null(tmp_path, monkeypatch):
+    monkeypatch.setenv("APR_RESULTS_DIR", str(tmp_path))
+
+    def strict(text):  # JSON proper: no NaN / Infinity tokens
+        return json.loads(text, parse_constant=lambda c: pytest.fail(f"non-standard JSON constant {c}"))
+
+    path = save_result("nan_run", {"median_t_m": float("nan"), "mean": float("inf"), "ok": 0.5,
+                                   "per_frame": torch.tensor([1.0, float("nan")])})
+    m = strict(path.read_text())["metrics"]
+    assert m == {"median_t_m": None, "mean": None, "ok": 0.5, "per_frame": [1.0, None]}
+    record_run("nan_run2", {"median_t_m": float("nan"), "t_err_m": [float("nan"), 0.1]})
+    assert load_result("nan_run2")["metrics"] == {"median_t_m": None, "t_err_m": [None, 0.1]}
+
+
+def test_run_key_and_resume_check_share_one_description():
+    assert experiments._describe is runspec.describe
+
+    def make(beta):
+        return lambda pred, batch: beta * pred
+
+    # two lambdas of the same name differ by what they close over; the same closure is the same
+    assert runspec.describe(make(1.0)) == runspec.describe(make(1.0)) != runspec.describe(make(2.0))
+    assert runspec.spec_digest(runspec.describe({"lr": 1e-3})) != runspec.spec_digest(runspec.describe({"lr": 1e-2}))
+    diffs = runspec.spec_diff({"a": {"b": 1, "c": 2}, "d": 3}, {"a": {"b": 1, "c": 5}, "d": 3})
+    assert diffs == [("a.c", 2, 5)]
