@@ -125,6 +125,15 @@ def T_wc_to_cambridge(T_wc) -> tuple[torch.Tensor, torch.Tensor]:
     return T[:3, 3].clone(), quat_normalize(quat_conj(matrix_to_quat(T[:3, :3])))
 
 
+def png_size(path) -> tuple[int, int] | None:
+    """(H, W) of a PNG file from its header (no decoding), or ``None`` when it is not a PNG."""
+    with open(path, "rb") as f:
+        head = f.read(24)
+    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+        return None
+    return int.from_bytes(head[20:24], "big"), int.from_bytes(head[16:20], "big")
+
+
 def seven_scenes_intrinsics(height: int = 480, width: int = 640) -> torch.Tensor:
     """7-Scenes colour intrinsics (f = 585, c = (320, 240) at 640x480), rescaled to (height, width)."""
     return scale_intrinsics(intrinsics(585.0, 585.0, 320.0, 240.0), (480, 640), (height, width))

@@ -1,7 +1,13 @@
-"""Loaders of local copies of the real benchmarks: Microsoft 7-Scenes and Cambridge Landmarks."""
+"""Loaders of local copies of the real benchmarks: Microsoft 7-Scenes and Cambridge Landmarks.
+
+Both loaders check the whole listing when the dataset is built (every pose parsed, every
+file it names present), so a broken copy fails at once with the path and line, never in
+the middle of an epoch; the rules they follow for irregular files are in their docstrings.
+"""
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +16,8 @@ import torch
 from ..camera import intrinsics, scale_intrinsics
 from ..geometry import matrix_to_quat, quat_normalize
 from .formats import (CAMBRIDGE_LAYOUT, SEVEN_SCENES_LAYOUT, _hw, _item_from_pose, cambridge_to_T_wc, check_rigid,
-                      depth_png_to_metres, parse_cambridge_line, read_pose_txt, resize_item, seven_scenes_intrinsics)
+                      depth_png_to_metres, parse_cambridge_line, png_size, read_pose_txt, resize_item,
+                      seven_scenes_intrinsics)
 
 
 class _RealBase(torch.utils.data.Dataset):
@@ -80,6 +87,13 @@ def _read_color(path: Path) -> np.ndarray:
     return np.ascontiguousarray(img[..., ::-1])
 
 
+def _check_depth_size(depth_path: Path, hw_depth, color_path: Path, hw_color) -> None:
+    if tuple(hw_depth) != tuple(hw_color):
+        raise ValueError(f"depth image {depth_path} is {hw_depth[1]}x{hw_depth[0]} but its colour image "
+                         f"{color_path.name} is {hw_color[1]}x{hw_color[0]} (W x H); a depth map is not "
+                         "stretched to fit: fix the file or load with depth=False")
+
+
 class SevenScenes(_RealBase):
     """Microsoft 7-Scenes from a local copy: ``SevenScenes(root, scene, split, image_size=64)``.
 
@@ -89,6 +103,17 @@ class SevenScenes(_RealBase):
     colour camera (it comes from the Kinect's depth sensor); we resize it with nearest
     neighbour and do not re-project it. Intrinsics: f = 585, c = (320, 240) at 640x480,
     rescaled to ``image_size`` (an int gives square images: fx and fy scale separately).
+
+    Rules (checked when the dataset is built):
+
+    * split file: blank lines are skipped; any other line must read ``sequenceN``
+      (``ValueError`` with file and line); a sequence listed twice is loaded once, with a
+      warning naming both lines;
+    * a frame is every ``frame-XXXXXX`` with a ``color.png`` or a ``pose.txt``; each needs
+      both, and ``depth.png`` too when ``depth=True``: a missing file raises
+      ``FileNotFoundError`` naming it (no frame is dropped silently);
+    * a depth PNG must have the size of its colour image (``ValueError`` naming both):
+      it is never stretched to fit.
     """
 
     has_depth = True
@@ -108,14 +133,7 @@ class SevenScenes(_RealBase):
         split_file = folder / ("TrainSplit.txt" if split == "train" else "TestSplit.txt")
         if not split_file.exists():
             raise FileNotFoundError(f"missing split file {split_file}; expected layout: {SEVEN_SCENES_LAYOUT}")
-        seqs = []
-        for lineno, line in enumerate(split_file.read_text().splitlines(), start=1):
-            line = line.strip()
-            if not line:
-                continue
-            if not line.lower().startswith("sequence") or not line[8:].isdigit():
-                raise ValueError(f"{split_file}, line {lineno}: expected 'sequenceN', got {line!r}")
-            seqs.append(int(line[8:]))
+        seqs = self._read_split(split_file)
         self.K = seven_scenes_intrinsics(*self.hw)
         self.records = []
         for s in seqs:
@@ -123,13 +141,57 @@ class SevenScenes(_RealBase):
             if not sdir.is_dir():
                 raise FileNotFoundError(f"sequence folder {sdir} (listed in {split_file}) does not exist; "
                                         f"expected layout: {SEVEN_SCENES_LAYOUT}")
-            for pose in sorted(sdir.glob("frame-*.pose.txt")):
-                stem = pose.name[: -len(".pose.txt")]
-                self.records.append({"seq": s, "frame": int(stem[6:]), "T_wc": read_pose_txt(pose),
-                                     "color": sdir / f"{stem}.color.png", "depth": sdir / f"{stem}.depth.png"})
+            for stem in self._frame_stems(sdir):
+                r = {"seq": s, "frame": int(stem[6:]), "color": sdir / f"{stem}.color.png",
+                     "depth": sdir / f"{stem}.depth.png", "pose": sdir / f"{stem}.pose.txt"}
+                self._check_frame_files(r)
+                r["T_wc"] = read_pose_txt(r.pop("pose"))
+                self.records.append(r)
         if not self.records:
             raise FileNotFoundError(f"no frame-*.pose.txt under {folder} for sequences {seqs}; "
                                     f"expected layout: {SEVEN_SCENES_LAYOUT}")
+
+    @staticmethod
+    def _read_split(split_file: Path) -> list[int]:
+        """Sequence numbers listed in a split file, in order; a repeated one is kept once (warning)."""
+        seqs, first_line = [], {}
+        for lineno, line in enumerate(split_file.read_text().splitlines(), start=1):
+            line = line.strip()
+            if not line:
+                continue
+            if not line.lower().startswith("sequence") or not line[8:].isdigit():
+                raise ValueError(f"{split_file}, line {lineno}: expected 'sequenceN', got {line!r}")
+            s = int(line[8:])
+            if s in first_line:
+                warnings.warn(f"{split_file}, line {lineno}: sequence {s} is already listed on line "
+                              f"{first_line[s]}; it is loaded once", stacklevel=3)
+                continue
+            first_line[s] = lineno
+            seqs.append(s)
+        return seqs
+
+    @staticmethod
+    def _frame_stems(sdir: Path) -> list[str]:
+        """``frame-XXXXXX`` of every colour image or pose file in a sequence folder, sorted."""
+        stems = set()
+        for suffix in (".color.png", ".pose.txt"):
+            stems.update(p.name[: -len(suffix)] for p in sdir.glob(f"frame-*{suffix}"))
+        bad = sorted(x for x in stems if not x[6:].isdigit())
+        if bad:
+            raise ValueError(f"{sdir}: {bad[0]} is not a frame name 'frame-XXXXXX' (XXXXXX: digits)")
+        return sorted(stems)
+
+    def _check_frame_files(self, r: dict) -> None:
+        needed = [r["pose"], r["color"]] + ([r["depth"]] if self.has_depth else [])
+        for path in needed:
+            if not path.is_file():
+                raise FileNotFoundError(f"frame {r['frame']} of sequence {r['seq']} has no {path.name}: {path} "
+                                        "does not exist (every frame needs .color.png and .pose.txt, and "
+                                        f".depth.png with depth=True); expected layout: {SEVEN_SCENES_LAYOUT}")
+        if self.has_depth:
+            hw_c, hw_d = png_size(r["color"]), png_size(r["depth"])
+            if hw_c is not None and hw_d is not None:
+                _check_depth_size(r["depth"], hw_d, r["color"], hw_c)
 
     def _load(self, i: int) -> dict:
         import cv2
@@ -141,6 +203,7 @@ class SevenScenes(_RealBase):
             raw = cv2.imread(str(r["depth"]), cv2.IMREAD_UNCHANGED)
             if raw is None:
                 raise FileNotFoundError(f"cannot read depth {r['depth']}")
+            _check_depth_size(r["depth"], raw.shape[:2], r["color"], img.shape[:2])
             depth = depth_png_to_metres(raw).numpy()
         K0 = seven_scenes_intrinsics(*img.shape[:2])
         img, K, depth = resize_item(img, K0, self.hw, depth)
@@ -149,6 +212,15 @@ class SevenScenes(_RealBase):
         if depth is not None:
             item["depth"] = torch.from_numpy(np.ascontiguousarray(depth))[None]
         return item
+
+
+_IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+
+
+def _names_image(line: str) -> bool:
+    """Whether the first field of a Cambridge listing line is an image file name (a frame line)."""
+    fields = line.split()
+    return bool(fields) and fields[0].lower().endswith(_IMAGE_SUFFIXES)
 
 
 class CambridgeLandmarks(_RealBase):
@@ -161,6 +233,17 @@ class CambridgeLandmarks(_RealBase):
     1670 px at 1920 px, a typical value of the reconstruction's cameras) and a centred
     principal point. This is an approximation: pass ``K`` (3, 3) for the original image
     size if you know better.
+
+    Rules (checked when the dataset is built):
+
+    * header: every line before the first line whose first field names an image
+      (``.png``, ``.jpg`` or ``.jpeg``, any case) is a header line and is skipped. The
+      dataset's files have three (a title, the column names, a blank line); another
+      number (a headerless file, a two-line header) is accepted with a warning that says
+      how many were skipped, so no frame is lost to a fixed count;
+    * after the header, every non-blank line must be ``image X Y Z W P Q R``
+      (``ValueError`` with file and line) with a rigid pose;
+    * every listed image must exist (``FileNotFoundError`` with file, line and path).
     """
 
     def __init__(self, root, scene: str, split: str = "train", image_size=64, K=None, focal_ratio: float = 0.87,
@@ -182,18 +265,27 @@ class CambridgeLandmarks(_RealBase):
             raise FileNotFoundError(f"missing {listing}; expected layout: {CAMBRIDGE_LAYOUT}")
         self.records = []
         lines = listing.read_text().splitlines()
-        for lineno, line in enumerate(lines[3:], start=4):
+        n_header = next((i for i, line in enumerate(lines) if _names_image(line)), len(lines))
+        if not any(line.strip() for line in lines[n_header:]):
+            raise ValueError(f"{listing}: no frame lines (a line 'seqN/frameNNNNN.png X Y Z W P Q R'); "
+                             f"expected layout: {CAMBRIDGE_LAYOUT}")
+        if n_header != 3:
+            warnings.warn(f"{listing}: {n_header} header line(s) before the first frame on line {n_header + 1} "
+                          "(the dataset's files have 3); they are skipped", stacklevel=2)
+        for lineno, line in enumerate(lines[n_header:], start=n_header + 1):
             if not line.strip():
                 continue
-            name, centre, q_cw = parse_cambridge_line(line, where=f"{listing}, line {lineno}")
-            T = check_rigid(cambridge_to_T_wc(centre, q_cw), where=f"{listing}, line {lineno}")
+            where = f"{listing}, line {lineno}"
+            name, centre, q_cw = parse_cambridge_line(line, where=where)
+            T = check_rigid(cambridge_to_T_wc(centre, q_cw), where=where)
+            if not (folder / name).is_file():
+                raise FileNotFoundError(f"{where}: image {folder / name} does not exist; "
+                                        f"expected layout: {CAMBRIDGE_LAYOUT}")
             seq_part = name.split("/")[0]
             digits = "".join(c for c in seq_part if c.isdigit())
             fdigits = "".join(c for c in Path(name).stem if c.isdigit())
             self.records.append({"seq": int(digits) if digits else 0, "frame": int(fdigits) if fdigits else lineno,
                                  "T_wc": T, "color": folder / name})
-        if not self.records:
-            raise ValueError(f"{listing}: no frames after the three header lines")
         h0, w0 = self._first_size()
         self.K = scale_intrinsics(self._K_for(h0, w0), (h0, w0), self.hw)
 
