@@ -18,8 +18,7 @@ SMALL = dict(image_size=24, n_seq=2, frames_per_seq=4)
 @pytest.fixture(scope="module")
 def scenes():
     """Two train sequences and one test sequence of 4 frames of 24x24 (train then test)."""
-    return SyntheticScene("office", "train", **SMALL), SyntheticScene("office", "test", **dict(SMALL, n_seq=1,
-                                                                                              n_train_seq=2))
+    return SyntheticScene("office", "train", **SMALL), SyntheticScene("office", "test", **dict(SMALL, n_seq=1))
 
 
 @pytest.fixture(scope="module")
