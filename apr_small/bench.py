@@ -8,7 +8,9 @@ backward + Adam step with the default loss), and inference latency (ms per image
 batch 1 and at the training batch size). Results go to ``save_result("bench", ...)``.
 
 A model that needs another input than ``(B, C, H, W)`` images (e.g. frame sequences)
-can provide ``model.example_input(batch_size, image_size) -> tensor``. A model that
+can provide ``model.example_input(batch_size, image_size) -> tensor``; a sequence or
+multi-view model with an int attribute ``frames_per_sample`` (N) is fed ``(B, N, C, H, W)``,
+and its speeds count all ``B * N`` images (one pose per image). A model that
 fails to build or run is reported with its error instead of stopping the benchmark.
 Timings are the median of a few repetitions after a warm-up, on however many CPU
 threads torch uses (``--threads``); they are only comparable on the same machine.
@@ -32,7 +34,9 @@ __all__ = ["bench_model", "run_bench", "main"]
 def _example(model, batch: int, size: int, in_channels: int = 3) -> torch.Tensor:
     if hasattr(model, "example_input"):
         return model.example_input(batch, size)
-    return torch.rand(batch, in_channels, size, size, generator=torch.Generator().manual_seed(0))
+    frames = getattr(model, "frames_per_sample", None)
+    shape = (batch, in_channels, size, size) if frames is None else (batch, int(frames), in_channels, size, size)
+    return torch.rand(*shape, generator=torch.Generator().manual_seed(0))
 
 
 def _timeit(fn, repeats: int) -> float:
