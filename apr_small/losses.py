@@ -147,6 +147,12 @@ class HomoscedasticLoss(nn.Module):
 
     The ``"dot"`` term is a single number per image, so both reductions agree for it.
     Inputs: ``{"t": (..., 3), "q": (..., 4)}``; every leading dim is averaged over.
+
+    A model that regresses the log-quaternion itself (TransAPR, MapNet) may add it to its
+    prediction, ``pred["log_q"]`` (..., 3); with ``rotation="l1_log"`` the rotation term is
+    then the L1 between it and the target's log, as in MapNet's code. (``log(q_hat)`` of
+    ``q_hat = exp(r)`` folds ``r`` into the ball ``||r|| <= pi/2``: the loss becomes periodic
+    in ``r``, and a prediction that crosses the ball's surface is pushed further out.)
     """
 
     def __init__(self, s_t: float = 0.0, s_q: float = -3.0, rotation: str = "l1_quat",
@@ -168,7 +174,11 @@ class HomoscedasticLoss(nn.Module):
     def terms(self, pred: dict, target: dict) -> tuple[torch.Tensor, torch.Tensor]:
         """The unweighted ``(L_t, L_q)`` (two scalars)."""
         t_hat, q_hat, t, q = _pair(pred, target)
-        return self._reduce((t_hat - t).abs()), self._reduce(ROTATION_LOSSES[self.rotation](q_hat, q))
+        if self.rotation == "l1_log" and "log_q" in pred:
+            rot = (_get(pred, "log_q", "pred", 3) - quat_log(quat_canonical(q))).abs()
+        else:
+            rot = ROTATION_LOSSES[self.rotation](q_hat, q)
+        return self._reduce((t_hat - t).abs()), self._reduce(rot)
 
     def combine(self, l_t: torch.Tensor, l_q: torch.Tensor) -> torch.Tensor:
         """``l_t exp(-s_t) + s_t + l_q exp(-s_q) + s_q`` for given unweighted terms."""
@@ -394,12 +404,14 @@ def graph_loss(pred: dict, target: dict, edges, abs_loss: Callable, rel_loss: Ca
     :class:`HomoscedasticLoss` with ``rotation="l1_log"`` (the d of the paper). The relative
     poses ``w_ij`` are :func:`relative_poses` of the predicted and of the true poses.
     Both losses average over their inputs, which gives the 1/|V| and 1/|E| of the paper.
+    A predicted ``log_q`` (B, N, 3) goes to the absolute term (see :class:`HomoscedasticLoss`).
     """
     t_hat, q_hat, t, q = _pair(pred, target)
     if t_hat.dim() != 3:
         raise ValueError(f"graph/sequence losses need (B, N, 3) poses, got {tuple(t_hat.shape)}")
     rel_loss = abs_loss if rel_loss is None else rel_loss
-    loss = abs_loss({"t": t_hat, "q": q_hat}, {"t": t, "q": q})
+    node_pred = {"t": t_hat, "q": q_hat, **({"log_q": pred["log_q"]} if "log_q" in pred else {})}
+    loss = abs_loss(node_pred, {"t": t, "q": q})
     edges = torch.as_tensor(edges, dtype=torch.long)
     if edges.numel() == 0:
         return loss

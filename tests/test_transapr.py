@@ -314,6 +314,27 @@ def test_transapr_loss_is_eq6_7_with_all_pairs():
     assert paper(pred, {"t": t, "q": q}).item() == pytest.approx(0.3 / 2 + 0.6 / 2 + 2 * 3.0, rel=1e-6)
 
 
+def test_loss_compares_the_regressed_log_quaternion_itself():
+    from apr_small.geometry import quat_exp
+    from apr_small.losses import HomoscedasticLoss
+    target_log = torch.tensor([[[1.5, 0.0, 0.0], [0.2, 0.1, 0.0]]])            # (1, 2, 3); 1.5 < pi/2
+    target = {"t": torch.zeros(1, 2, 3), "q": quat_exp(target_log)}
+    r = torch.tensor([[[1.7, 0.0, 0.0], [0.2, 0.1, 0.0]]])                     # frame 0 just outside the ball
+    pred = {"t": torch.zeros(1, 2, 3), "q": quat_exp(r), "log_q": r}
+    abs_loss = HomoscedasticLoss(0.0, 0.0, rotation="l1_log")
+    # with log_q: |1.7 - 1.5| over 2 frames x 3 components; through q: log(exp(r)) = -(pi - 1.7) in x
+    assert abs_loss.terms(pred, target)[1].item() == pytest.approx(0.2 / 6, abs=1e-6)
+    folded = {"t": pred["t"], "q": pred["q"]}
+    assert abs_loss.terms(folded, target)[1].item() == pytest.approx((math.pi - 1.7 + 1.5) / 6, abs=1e-5)
+    # the sequence loss hands log_q to its absolute term; inside the ball both agree
+    inside = {"t": pred["t"], "q": target["q"], "log_q": target_log}
+    loss = transapr_loss()
+    assert loss(inside, target).item() == pytest.approx(loss({"t": inside["t"], "q": inside["q"]}, target).item(), abs=1e-5)
+    assert loss(pred, target).item() < loss(folded, target).item() - 0.5
+    out = build_model("transapr", "tiny").eval()(_frames(1, 3, size=32))
+    assert set(out) == {"t", "q", "log_q"} and out["log_q"].shape == (1, 3, 3)
+
+
 def test_a_few_training_steps_reduce_the_sequence_loss():
     g = torch.Generator().manual_seed(0)
     torch.manual_seed(0)

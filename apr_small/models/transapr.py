@@ -318,8 +318,10 @@ class TransAPR(nn.Module):
         return {k: shape(v) for k, v in self.forward_parts(x).items()}
 
     def forward(self, x: torch.Tensor) -> dict:
+        """``{"t": (B, T, 3), "q": (B, T, 4), "log_q": (B, T, 3)}``: ``log_q`` is the regressed ``r``,
+        which :func:`transapr_loss` compares with the target's log directly (Eq. 7)."""
         out = self.forward_parts(x)
-        return {"t": out["t"], "q": out["q"]}
+        return {"t": out["t"], "q": out["q"], "log_q": out["log_q"]}
 
     def attention_maps(self) -> dict:
         """Attention weights of the last forward pass, detached, one tensor per layer.
