@@ -24,6 +24,10 @@ and unit ``q`` ``(B, T, 4)`` (``w >= 0``), one pose per frame. The network (Fig.
 6. **Loss**, Eqs. (6)-(7): :func:`transapr_loss`, absolute term per frame plus relative-pose
    term over every ordered pair ``i != j``, L1 on ``t`` and on log-quaternions, one learned
    ``(beta, gamma)`` pair (:class:`apr_small.losses.SequenceLoss` with ``pairs="all"``).
+   ``forward`` also returns the regressed ``r`` as ``"log_q"``, and the loss compares that
+   with the target's log directly (as MapNet's code does): going through ``log(exp(r))``
+   folds ``r`` into the ball ``||r|| <= pi/2``, the loss turns periodic in ``r`` and training
+   diverges on scenes whose rotations lie near that surface (measured on the synthetic office).
 
 Ablation switches (Table V), constructor arguments named after the paper's modules:
 ``spatial`` (the spatial-wise module), ``temporal`` (the temporal-wise module),
@@ -59,7 +63,7 @@ Choices the paper leaves open (ours, each a keyword argument or a constant):
   heads, FFN 128, dropout 0.1, levels (1, 2, 3).
 
 Parameter count at paper size: :func:`parameter_breakdown` (printed by ``python -m
-apr_small.models.transapr``); about 60 M, 38 M of it in the two encoders.
+apr_small.models.transapr``); 61,679,942 (tested), 37.8 M of it in the two encoders.
 """
 
 from __future__ import annotations
@@ -240,7 +244,7 @@ class HFAHead(nn.Module):
 
 
 class TransAPR(nn.Module):
-    """TransAPR: ``(B, T, C, H, W) -> {"t": (B, T, 3), "q": (B, T, 4)}``; see the module docstring.
+    """TransAPR: ``(B, T, C, H, W) -> {"t": (B, T, 3), "q": (B, T, 4), "log_q": (B, T, 3)}``; see the module docstring.
 
     ``cfg``: a :class:`TransAPRConfig`. Switches: ``spatial``, ``temporal``, ``multi_scale``,
     ``multi_level`` (Table V); ``spatial_encoding`` / ``temporal_encoding`` (the sine
