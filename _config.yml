@@ -41,6 +41,7 @@ sphinx:
     - sphinx_exercise
     - sphinx_proof
     - sphinx-mathjax-offline
+    - apr_small.sphinx_runs
   config:
     nb_execution_raise_on_error: true
     # No widget scripts from CDNs: the book must work offline; each widget has a static figure beside it.

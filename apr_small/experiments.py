@@ -34,7 +34,7 @@ from .runspec import describe as _describe  # one description of a run, shared w
 
 __all__ = ["code_version", "scene_data", "novel_data", "default_image_size", "train_and_evaluate", "RunResult",
            "STANDARD_FIT", "standard_steps", "standard_fit", "standard_run", "seed_runs", "seed_name", "baseline",
-           "baseline_seeds", "HEADLINE_SEEDS", "steps_to_epochs"]
+           "baseline_seeds", "HEADLINE_SEEDS", "steps_to_epochs", "set_chapter"]
 
 
 @functools.lru_cache(maxsize=1)
@@ -171,11 +171,21 @@ def train_and_evaluate(
     seconds = time.perf_counter() - start
     input_fn = fit_kwargs.get("input_fn")
     metrics = evaluate(model, test_set, input_fn=input_fn)
-    if record:
-        record_run(run_name, metrics, {k: v for k, v in config.items() if k not in ("train", "test")},
-                   history=history)
     trained = history.time_s[-1] if history.time_s else seconds
-    return RunResult(run_name, model, history, metrics, trained, seconds < 0.5 * trained, ckpt)
+    from_cache = seconds < 0.5 * trained
+    if record:
+        extra = {"chapter": _CHAPTER["name"], "from_cache": from_cache, "train_s": trained}
+        record_run(run_name, metrics, dict({k: v for k, v in config.items() if k not in ("train", "test")}, **extra),
+                   history=history)
+    return RunResult(run_name, model, history, metrics, trained, from_cache, ckpt)
+
+
+_CHAPTER = {"name": None}
+
+
+def set_chapter(name: str | None) -> None:
+    """Name the chapter whose runs follow (recorded in each run's JSON for the build report)."""
+    _CHAPTER["name"] = name
 
 
 def _steps_per_epoch(n: int, batch_size: int) -> int:

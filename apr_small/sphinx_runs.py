@@ -1,0 +1,94 @@
+"""Sphinx extension: the ``{apr-runs-table}`` directive of the build report.
+
+It lists, per chapter, the training runs that this build recorded (``$APR_RESULTS_DIR``,
+the JSON of :func:`apr_small.experiments.train_and_evaluate`): how many were trained, how
+many were served from the run cache, their optimisation steps and training seconds. The
+table is filled in after every document has been read (``doctree-resolved``), that is
+after every chapter has executed, so it describes this build, whatever the page order.
+Only runs of this budget and this code version are counted.
+"""
+
+from __future__ import annotations
+
+from docutils import nodes
+from sphinx.util.docutils import SphinxDirective
+
+__all__ = ["setup", "collect_runs"]
+
+
+class runs_table_node(nodes.General, nodes.Element):  # noqa: N801 (docutils node naming)
+    pass
+
+
+class RunsTable(SphinxDirective):
+    def run(self):
+        return [runs_table_node()]
+
+
+def collect_runs() -> dict:
+    """``{chapter: {"trained": n, "cached": n, "steps": total, "seconds": total, "runs": [names]}}``."""
+    from . import results
+    from .config import budget
+    from .experiments import code_version
+
+    out: dict = {}
+    current, name_of_budget = code_version(), budget()
+    for name in results.list_results():
+        try:
+            rec = results.load_result(name)
+        except (OSError, ValueError):
+            continue
+        cfg = rec.get("config", {})
+        if rec.get("budget") != name_of_budget or cfg.get("code") != current or "steps" not in cfg:
+            continue
+        row = out.setdefault(cfg.get("chapter") or "(no chapter named)",
+                             {"trained": 0, "cached": 0, "steps": 0, "seconds": 0.0, "runs": []})
+        cached = bool(cfg.get("from_cache"))
+        row["cached" if cached else "trained"] += 1
+        if not cached:
+            row["steps"] += int(cfg["steps"])
+            row["seconds"] += float(cfg.get("train_s") or 0.0)
+        row["runs"].append(name)
+    return out
+
+
+def _table(header: list[str], rows: list[list[str]]) -> nodes.table:
+    table = nodes.table()
+    group = nodes.tgroup(cols=len(header))
+    table += group
+    for _ in header:
+        group += nodes.colspec(colwidth=1)
+    head, body = nodes.thead(), nodes.tbody()
+    for cells, parent in [(header, head)] + [(r, body) for r in rows]:
+        row = nodes.row()
+        for cell in cells:
+            entry = nodes.entry()
+            entry += nodes.paragraph(text=cell)
+            row += entry
+        parent += row
+    group += head
+    group += body
+    return table
+
+
+def _fill(app, doctree, docname):
+    for node in list(doctree.findall(runs_table_node)):
+        runs = collect_runs()
+        if not runs:
+            node.replace_self(nodes.paragraph(text="No training run of this budget and code version was recorded "
+                                                   "in this build."))
+            continue
+        rows = [[ch, str(r["trained"]), str(r["cached"]), f"{r['steps']:,}", f"{r['seconds']:.0f}",
+                 ", ".join(sorted(r["runs"]))] for ch, r in sorted(runs.items())]
+        rows.append(["total", str(sum(r["trained"] for r in runs.values())),
+                     str(sum(r["cached"] for r in runs.values())), f"{sum(r['steps'] for r in runs.values()):,}",
+                     f"{sum(r['seconds'] for r in runs.values()):.0f}", ""])
+        node.replace_self(_table(["chapter", "runs trained", "runs from the cache", "steps trained",
+                                  "training seconds", "runs"], rows))
+
+
+def setup(app):
+    app.add_node(runs_table_node)
+    app.add_directive("apr-runs-table", RunsTable)
+    app.connect("doctree-resolved", _fill)
+    return {"parallel_read_safe": True, "parallel_write_safe": True}
