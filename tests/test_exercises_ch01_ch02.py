@@ -31,11 +31,24 @@ def test_library_functions_pass_the_checkers():
     assert check_cambridge_to_T_wc(lambda c, q: G.pose_matrix(c, G.quat_conj(q)), strict=True)
 
 
+def hamilton(p, q):
+    """The plain Hamilton product (no sign fixing), written out for the wrong answers below."""
+    pw, px, py, pz = p.unbind(-1)
+    qw, qx, qy, qz = q.unbind(-1)
+    return torch.stack([pw * qw - px * qx - py * qy - pz * qz, pw * qx + px * qw + py * qz - pz * qy,
+                        pw * qy - px * qz + py * qw + pz * qx, pw * qz + px * qy - py * qx + pz * qw], dim=-1)
+
+
 def test_quat_mul_catches_the_wrong_order_and_random_signs(capsys):
-    fails_with(check_quat_mul, lambda p, q: check_quat_mul.reference(q, p), capsys, "quat_mul(p, q)")
+    assert check_quat_mul(hamilton, strict=True)
     assert check_quat_mul(G.quat_mul, strict=True)  # canonical w >= 0 is accepted
-    fails_with(check_quat_mul, lambda p, q: check_quat_mul.reference(p, q) * torch.where(p[:, :1] < 0, -1.0, 1.0),
+    fails_with(check_quat_mul, lambda p, q: hamilton(q, p), capsys, "quat_mul(p, q)")
+    fails_with(check_quat_mul, lambda p, q: hamilton(p, q) * torch.where(p[:, :1] < 0, -1.0, 1.0),
                capsys, "sign is flipped")
+
+
+def test_quat_mul_catches_float32_precision_loss(capsys):
+    fails_with(check_quat_mul, lambda p, q: hamilton(p.float(), q.float()), capsys, "float32")
 
 
 def test_quat_to_matrix_catches_the_transpose(capsys):

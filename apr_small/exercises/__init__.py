@@ -1,15 +1,23 @@
 """Checkers for the code exercises of every chapter.
 
-Each checker is a function ``check_<name>(fn)`` that builds seeded inputs,
-calls the reader's ``fn``, compares its output with the checker's own
-reference answer and prints a clear pass/fail message. It returns ``True`` on
-success and ``False`` on failure (``strict=True`` raises ``AssertionError``
-instead, which is how the book build and the tests call it with the reference
-solution, so a broken reference fails the build).
+Each checker is a function ``check_<name>(fn)`` that builds seeded inputs, calls the
+reader's ``fn`` and compares its output with an answer it does **not** hold a copy of:
+the package's own implementation (``apr_small.geometry``, ``losses``, ``camera``,
+``data``, ``models.blocks``), SciPy / NumPy / PyTorch, or values computed once and
+stored as numbers. It prints ✓ or what is wrong and returns ``True`` / ``False``;
+``strict=True`` raises ``AssertionError`` instead (the book build and the autograder use
+that). Messages name the exercise by its number in the book (``Exercise 8.4``) and cite
+the papers' equations as ``(paper Eq. 14)``.
 
-Checkers are registered with :func:`checker`, which records the reference
-solution beside them; :func:`run_all_references` runs every checker on its
-reference and is called by the tests.
+The reference solutions live only in the chapters' solution blocks (the instructor
+edition); the tests run every checker on them. A student can read every checker, and
+calling the library function that an exercise re-derives passes its checker: graders
+should read the code (``book/instructors.md``).
+
+Checkers are registered with :func:`checker`, which records the exercise they belong to:
+its label in the book, its number, and the function the student writes (name and
+signature). :func:`for_exercise` looks them up; the student edition uses that to write a
+stub and the checker call into each exercise's code cell.
 
 The chapter modules (``ch01_rotations``, ...) are imported here so that
 ``from apr_small.exercises import check_quat_mul`` works.
@@ -19,57 +27,101 @@ from __future__ import annotations
 
 import importlib
 import pkgutil
+import re
 import traceback
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable
 
+import numpy as np
 import torch
+
+_SIGNATURE = re.compile(r"^(?P<name>[A-Za-z_]\w*)\((?P<args>.*)\)$")
 
 
 @dataclass
 class Checker:
+    """One registered checker and the exercise it grades.
+
+    ``exercise`` is the exercise's label in the book (``ex-01-hamilton``), ``number`` its
+    per-chapter number (``"1.1"``), ``function`` the signature the student writes
+    (``"quat_mul_mine(p, q)"``).
+    """
+
     name: str
     chapter: str
-    check: Callable[[Callable], None]  # raises AssertionError with a message on failure
-    reference: Callable
+    exercise: str
+    number: str
+    function: str
+    check: Callable[[Callable], None] = field(repr=False)  # raises AssertionError with a message
 
-    def __call__(self, fn: Callable, strict: bool = False) -> bool:
+    def __post_init__(self):
+        if not _SIGNATURE.match(self.function):
+            raise ValueError(f"checker {self.name}: function must look like 'name(a, b)', got {self.function!r}")
+        if not re.fullmatch(r"\d+\.\d+", self.number):
+            raise ValueError(f"checker {self.name}: number must look like '8.4', got {self.number!r}")
+
+    @property
+    def function_name(self) -> str:
+        """The name of the function the student writes, e.g. ``quat_mul_mine``."""
+        return _SIGNATURE.match(self.function)["name"]
+
+    @property
+    def title(self) -> str:
+        return f"Exercise {self.number} ({self.name})"
+
+    def stub(self) -> str:
+        """The placeholder the student edition puts where the solution was."""
+        return f"def {self.function}:\n    # YOUR CODE HERE\n    raise NotImplementedError()\n"
+
+    def call(self) -> str:
+        """The checker call, as the student runs it: ``check_quat_mul(quat_mul_mine)``."""
+        return f"{self.name}({self.function_name})"
+
+    def __call__(self, fn: Callable, strict: bool = False, verbose: bool = True) -> bool:
+        """Run the checks on ``fn``; print ✓ or why not (unless ``verbose=False``)."""
+
+        def fail(msg: str, cause: BaseException | None = None) -> bool:
+            if strict:
+                raise AssertionError(msg) from cause
+            if verbose:
+                print(msg)
+            return False
+
+        if not callable(fn):
+            return fail(f"✗ {self.title}: expected your function, got {type(fn).__name__} {fn!r}")
         try:
             self.check(fn)
         except AssertionError as err:
-            msg = f"✗ {self.name}: not yet. {err}"
-            if strict:
-                raise AssertionError(msg) from None
-            print(msg)
-            return False
+            return fail(f"✗ {self.title}: not yet. {err}")
         except NotImplementedError:
-            msg = f"✗ {self.name}: the function still raises NotImplementedError."
-            if strict:
-                raise AssertionError(msg) from None
-            print(msg)
-            return False
+            return fail(f"✗ {self.title}: {self.function_name} still raises NotImplementedError: "
+                        "write its body, then run this cell again.")
         except Exception as err:  # the reader's code crashed: show where
-            msg = f"✗ {self.name}: your function raised {type(err).__name__}: {err}"
-            if strict:
-                raise AssertionError(msg) from err
-            print(msg)
-            traceback.print_exc(limit=3)
-            return False
-        print(f"✓ {self.name}: all checks passed.")
+            if not strict and verbose:
+                traceback.print_exc(limit=3)
+            return fail(f"✗ {self.title}: your function raised {type(err).__name__}: {err}", err)
+        if verbose:
+            print(f"✓ {self.title}: all checks passed.")
         return True
 
 
 REGISTRY: dict[str, Checker] = {}
 
 
-def checker(reference: Callable, chapter: str):
-    """Decorator: register ``check_fn(fn)`` (raising ``AssertionError``) with its reference."""
+def checker(chapter: str, exercise: str, number: str, function: str):
+    """Decorator: register ``check_fn(fn)`` (raising ``AssertionError``) for one exercise.
+
+    ``chapter`` is the chapter's file stem (``"08_canet"``), ``exercise`` the exercise's
+    label in it, ``number`` the book's per-chapter number, ``function`` the signature the
+    student writes. ``tests/test_exercises.py`` checks all four against the chapters.
+    """
 
     def wrap(check_fn: Callable[[Callable], None]) -> Checker:
         name = check_fn.__name__
         if name in REGISTRY:
             raise ValueError(f"checker {name!r} registered twice")
-        c = Checker(name=name, chapter=chapter, check=check_fn, reference=reference)
+        c = Checker(name=name, chapter=chapter, exercise=exercise, number=number, function=function,
+                    check=check_fn)
         c.__doc__ = check_fn.__doc__
         REGISTRY[name] = c
         return c
@@ -77,21 +129,67 @@ def checker(reference: Callable, chapter: str):
     return wrap
 
 
+def for_exercise(label: str) -> list[Checker]:
+    """The checkers of the exercise labelled ``label``, in the order they were registered."""
+    return [c for c in REGISTRY.values() if c.exercise == label]
+
+
+def as_tensor(x, what: str) -> torch.Tensor:
+    """``x`` as a tensor without losing precision (Python floats become float64, not float32)."""
+    if isinstance(x, torch.Tensor):
+        return x
+    try:
+        return torch.as_tensor(np.asarray(x))
+    except Exception:
+        try:
+            return torch.as_tensor(x)
+        except Exception as err:  # None, a list of tensors, ...
+            raise AssertionError(f"{what}: expected a number or a tensor, got {type(x).__name__} ({err})")
+
+
+def output_tensor(x, shape: tuple[int, ...], what: str,
+                  nan_hint: str = "a division by zero, or acos of a number just above 1?") -> torch.Tensor:
+    """The reader's answer as a float64 tensor of ``shape``, or an ``AssertionError`` that says why not.
+
+    The checkers' inputs are float64: an answer in lower precision is refused with that
+    reason (precision lost by ``.float()`` or a float32 tensor built inside the function).
+    """
+    t = as_tensor(x, what)
+    if tuple(t.shape) != tuple(shape):
+        raise AssertionError(f"{what}: expected shape {tuple(shape)}, got {tuple(t.shape)}")
+    if t.is_floating_point() and t.dtype != torch.float64:
+        raise AssertionError(f"{what}: the inputs are float64 but your answer is "
+                             f"{str(t.dtype).replace('torch.', '')}: keep the inputs' dtype "
+                             "(no .float(), no float32 tensors inside the function)")
+    t = t.detach().to(torch.float64)
+    if not bool(torch.isfinite(t).all()):
+        bad = int((~torch.isfinite(t)).reshape(t.shape[0], -1).any(dim=-1).sum()) if t.dim() else 1
+        raise AssertionError(f"{what}: {bad} entries are NaN or infinite ({nan_hint})")
+    return t
+
+
 def assert_close(actual, expected, what: str, atol: float = 1e-5, rtol: float = 1e-5) -> None:
-    """Assert two tensors agree, with a message that names ``what`` and the largest difference."""
-    actual = torch.as_tensor(actual)
-    expected = torch.as_tensor(expected)
+    """Assert two tensors agree, with a message that names ``what`` and the largest difference.
+
+    A float32 answer to a float64 question that misses the tolerance is told so: that is
+    precision lost by ``.float()`` or ``torch.tensor(..., dtype=torch.float32)``.
+    """
+    actual = as_tensor(actual, what)
+    expected = as_tensor(expected, what)
     if actual.shape != expected.shape:
         raise AssertionError(f"{what}: expected shape {tuple(expected.shape)}, got {tuple(actual.shape)}")
-    actual = actual.to(expected.dtype)
+    given = actual.dtype
+    low_precision = actual.is_floating_point() and expected.dtype == torch.float64 and given != torch.float64
+    actual = actual.detach().to(expected.dtype)
+    if not bool(torch.isfinite(actual).all()) and bool(torch.isfinite(expected).all()):
+        raise AssertionError(f"{what}: the answer contains NaN or infinite values")
     if not torch.allclose(actual, expected, atol=atol, rtol=rtol):
         diff = (actual - expected).abs().max().item()
-        raise AssertionError(f"{what}: largest difference from the reference is {diff:.3g}")
-
-
-def run_all_references() -> dict[str, bool]:
-    """Run every registered checker on its own reference solution (strict)."""
-    return {name: c(c.reference, strict=True) for name, c in sorted(REGISTRY.items())}
+        hint = ""
+        if low_precision:
+            hint = (f" Your answer is {str(given).replace('torch.', '')} for float64 inputs: precision is lost "
+                    "somewhere (.float(), or a float32 tensor); keep the inputs' dtype.")
+        raise AssertionError(f"{what}: largest difference from the expected value is {diff:.3g}.{hint}")
 
 
 def _load_chapter_modules() -> None:

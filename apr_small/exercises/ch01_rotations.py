@@ -1,8 +1,8 @@
 """Checkers for the code exercises of chapter 1 (rotations and quaternions).
 
-Every checker builds seeded inputs, computes its expected answer independently of
-``apr_small.geometry`` (with ``scipy.spatial.transform.Rotation``, which stores
-quaternions scalar *last*, ``(x, y, z, w)``), and compares.
+Every checker builds seeded inputs and computes its expected answer with
+``scipy.spatial.transform.Rotation`` (which stores quaternions scalar *last*,
+``(x, y, z, w)``), independently of ``apr_small.geometry``, and compares.
 """
 
 from __future__ import annotations
@@ -13,27 +13,14 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
-from . import assert_close, checker
+from . import assert_close, checker, output_tensor as _output
 
 __all__ = ["check_quat_mul", "check_quat_to_matrix", "check_rotation_error_deg", "check_quat_log"]
 
+CHAPTER = "01_rotations"
+
 
 # ----------------------------------------------------------------------------- helpers
-
-
-def _output(x, shape: tuple[int, ...], what: str) -> torch.Tensor:
-    """The reader's answer as a float64 tensor of ``shape``, or an AssertionError that says why not."""
-    try:
-        t = torch.as_tensor(x)
-    except Exception as err:  # e.g. a list of tensors, None
-        raise AssertionError(f"{what}: expected a tensor of shape {shape}, got {type(x).__name__} ({err})")
-    if tuple(t.shape) != tuple(shape):
-        raise AssertionError(f"{what}: expected shape {tuple(shape)}, got {tuple(t.shape)}")
-    t = t.detach().to(torch.float64)
-    if not bool(torch.isfinite(t).all()):
-        bad = int((~torch.isfinite(t)).any(dim=-1).sum()) if t.dim() else 1
-        raise AssertionError(f"{what}: {bad} entries are NaN or infinite (the identity rotation, or |<q1, q2>| > 1?)")
-    return t
 
 
 def _seeded_quats(n: int, seed: int) -> torch.Tensor:
@@ -59,69 +46,21 @@ def _align_sign(actual: torch.Tensor, expected: torch.Tensor) -> torch.Tensor:
     return actual * sign
 
 
-# ----------------------------------------------------------------------------- references
-
-
-def _ref_quat_mul(p, q):
-    """Hamilton product ``p ⊗ q`` (B, 4), wxyz."""
-    pw, px, py, pz = p.unbind(-1)
-    qw, qx, qy, qz = q.unbind(-1)
-    return torch.stack(
-        [
-            pw * qw - px * qx - py * qy - pz * qz,
-            pw * qx + px * qw + py * qz - pz * qy,
-            pw * qy - px * qz + py * qw + pz * qx,
-            pw * qz + px * qy - py * qx + pz * qw,
-        ],
-        dim=-1,
-    )
-
-
-def _ref_quat_to_matrix(q):
-    """Rotation matrices (B, 3, 3) of unit quaternions q (B, 4)."""
-    q = q / q.norm(dim=-1, keepdim=True)
-    w, x, y, z = q.unbind(-1)
-    R = torch.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        dim=-1,
-    )
-    return R.reshape(q.shape[:-1] + (3, 3))
-
-
-def _ref_rotation_error_deg(q_hat, q):
-    """Rotation error in degrees (B,): ``2 acos(clip(|<q_hat, q>|, 0, 1))``."""
-    q_hat = q_hat / q_hat.norm(dim=-1, keepdim=True)
-    q = q / q.norm(dim=-1, keepdim=True)
-    dot = (q_hat * q).sum(-1).abs().clamp(0.0, 1.0)
-    return torch.rad2deg(2.0 * torch.acos(dot))
-
-
-def _ref_quat_log(q):
-    """MapNet log-quaternion (B, 3): ``arccos(w) v / ||v||``, 0 where v = 0."""
-    w, v = q[..., :1], q[..., 1:]
-    n = v.norm(dim=-1, keepdim=True)
-    scale = torch.where(n > 1e-12, torch.acos(w.clamp(-1.0, 1.0)) / n.clamp_min(1e-12), torch.zeros_like(n))
-    return scale * v
-
-
 # ----------------------------------------------------------------------------- checkers
 
 
-@checker(reference=_ref_quat_mul, chapter="01_rotations")
+@checker(chapter=CHAPTER, exercise="ex-01-hamilton", number="1.1", function="quat_mul_mine(p, q)")
 def check_quat_mul(fn):
-    """Exercise ex-01-hamilton: the Hamilton product ``fn(p, q)`` of wxyz quaternions (B, 4) -> (B, 4)."""
+    """The Hamilton product ``fn(p, q)`` of wxyz quaternions (B, 4) -> (B, 4)."""
     p, q = _seeded_quats(64, 1), _seeded_quats(64, 2)
-    expected = _from_scipy(_to_scipy(p) * _to_scipy(q))  # scipy: r1 * r2 applies r2 first
+    # scipy: r1 * r2 applies r2 first; its composition is the plain quaternion product
+    # (no sign fixing), so this is the Hamilton product p ⊗ q with its own sign
+    exact = _from_scipy(_to_scipy(p) * _to_scipy(q))
     out = _output(fn(p, q), (64, 4), "quat_mul(p, q)")
-    # scipy fixes the sign of its output: compare up to the sign q ~ -q first ...
-    assert_close(_align_sign(out, expected), expected, "quat_mul(p, q) (up to sign)", atol=1e-9)
+    # compare up to the sign q ~ -q first ...
+    assert_close(_align_sign(out, exact), exact, "quat_mul(p, q) (up to sign)", atol=1e-9)
     # ... then exactly: the Hamilton product of unit quaternions has one definite sign.
     # (the plain product, or the same flipped to w >= 0 as apr_small.geometry.quat_mul does)
-    exact = _ref_quat_mul(p, q)
     canonical = exact * torch.where(exact[:, :1] < 0, -1.0, 1.0).to(exact.dtype)
     if not (torch.allclose(out, exact, atol=1e-9) or torch.allclose(out, canonical, atol=1e-9)):
         raise AssertionError("quat_mul(p, q) is the right rotation but its sign is flipped for some "
@@ -131,9 +70,9 @@ def check_quat_mul(fn):
     assert_close(_align_sign(out, q[:1]), q[:1], "quat_mul(identity, q)")
 
 
-@checker(reference=_ref_quat_to_matrix, chapter="01_rotations")
+@checker(chapter=CHAPTER, exercise="ex-01-quat-to-matrix", number="1.2", function="quat_to_matrix_mine(q)")
 def check_quat_to_matrix(fn):
-    """Exercise ex-01-quat-to-matrix: rotation matrix ``fn(q)`` (B, 3, 3) of unit wxyz quaternions (B, 4)."""
+    """Rotation matrix ``fn(q)`` (B, 3, 3) of unit wxyz quaternions (B, 4)."""
     q = _seeded_quats(64, 3)
     expected = torch.from_numpy(_to_scipy(q).as_matrix())
     out = _output(fn(q), (64, 3, 3), "quat_to_matrix(q)")
@@ -144,9 +83,10 @@ def check_quat_to_matrix(fn):
                  "quat_to_matrix(-q) (q and -q are the same rotation)", atol=1e-9)
 
 
-@checker(reference=_ref_rotation_error_deg, chapter="01_rotations")
+@checker(chapter=CHAPTER, exercise="ex-01-rotation-error", number="1.3",
+         function="rotation_error_mine(q_hat, q)")
 def check_rotation_error_deg(fn):
-    """Exercise ex-01-rotation-error: rotation error ``fn(q_hat, q)`` in degrees (B,) between (B, 4) quaternions."""
+    """Rotation error ``fn(q_hat, q)`` in degrees (B,) between (B, 4) quaternions."""
     q = _seeded_quats(48, 4)
     g = torch.Generator().manual_seed(5)
     # q_hat: q perturbed by rotations of known angles, some by almost 180 degrees.
@@ -173,9 +113,9 @@ def check_rotation_error_deg(fn):
                  "rotation_error_deg(q_hat, 3 q) (normalise the quaternions first)", atol=1e-4, rtol=1e-6)
 
 
-@checker(reference=_ref_quat_log, chapter="01_rotations")
+@checker(chapter=CHAPTER, exercise="ex-01-quat-log", number="1.4", function="quat_log_mine(q)")
 def check_quat_log(fn):
-    """Exercise ex-01-quat-log: the MapNet log-quaternion ``fn(q)`` (B, 3) of unit wxyz quaternions (B, 4), w >= 0."""
+    """The MapNet log-quaternion ``fn(q)`` (B, 3) of unit wxyz quaternions (B, 4), w >= 0."""
     q = _seeded_quats(64, 6)
     q = q * torch.where(q[:, :1] < 0, -1.0, 1.0).to(q.dtype)  # canonical w >= 0
     q[0] = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=torch.float64)  # the identity: v = 0

@@ -10,23 +10,11 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
-from . import assert_close, checker
+from . import assert_close, checker, output_tensor as _output
 
 __all__ = ["check_pose_inverse", "check_relative_pose", "check_cambridge_to_T_wc", "check_camera_centre"]
 
-
-def _output(x, shape: tuple[int, ...], what: str) -> torch.Tensor:
-    """The reader's answer as a float64 tensor of ``shape``, or an AssertionError that says why not."""
-    try:
-        t = torch.as_tensor(x)
-    except Exception as err:
-        raise AssertionError(f"{what}: expected a tensor of shape {shape}, got {type(x).__name__} ({err})")
-    if tuple(t.shape) != tuple(shape):
-        raise AssertionError(f"{what}: expected shape {tuple(shape)}, got {tuple(t.shape)}")
-    t = t.detach().to(torch.float64)
-    if not bool(torch.isfinite(t).all()):
-        raise AssertionError(f"{what}: the answer contains NaN or infinite values")
-    return t
+CHAPTER = "02_rigid_motions"
 
 
 def _seeded_poses(n: int, seed: int) -> torch.Tensor:
@@ -38,59 +26,18 @@ def _seeded_poses(n: int, seed: int) -> torch.Tensor:
     return torch.from_numpy(T)
 
 
-# ----------------------------------------------------------------------------- references
-
-
-def _ref_pose_inverse(T):
-    """Inverse (B, 4, 4) of rigid transforms: ``[R^T | -R^T t]``."""
-    R, t = T[..., :3, :3], T[..., :3, 3:]
-    Rt = R.transpose(-1, -2)
-    out = torch.zeros_like(T)
-    out[..., :3, :3] = Rt
-    out[..., :3, 3:] = -Rt @ t
-    out[..., 3, 3] = 1.0
-    return out
-
-
-def _ref_relative_pose(T_i, T_j):
-    """Relative pose ``T_ij = inv(T_i) @ T_j`` (B, 4, 4): camera j expressed in camera i."""
-    return _ref_pose_inverse(T_i) @ T_j
-
-
-def _ref_cambridge_to_T_wc(c, q_cw):
-    """Camera-to-world ``T_wc`` (4, 4) from a Cambridge line: centre ``c`` (3,), world-to-camera wxyz ``q_cw`` (4,)."""
-    c = torch.as_tensor(c, dtype=torch.float64)
-    q = torch.as_tensor(q_cw, dtype=torch.float64)
-    w, x, y, z = (q / q.norm()).unbind(-1)
-    R_cw = torch.stack(
-        [
-            torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)]),
-            torch.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)]),
-            torch.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]),
-        ]
-    )
-    T = torch.eye(4, dtype=torch.float64)
-    T[:3, :3] = R_cw.T
-    T[:3, 3] = c
-    return T
-
-
-def _ref_camera_centre(T_cw):
-    """Camera centre in world coordinates (B, 3) from world-to-camera poses (B, 4, 4): ``-R^T t``."""
-    R, t = T_cw[..., :3, :3], T_cw[..., :3, 3:]
-    return (-R.transpose(-1, -2) @ t)[..., 0]
-
-
 # ----------------------------------------------------------------------------- checkers
 
 
-@checker(reference=_ref_pose_inverse, chapter="02_rigid_motions")
+@checker(chapter=CHAPTER, exercise="ex-02-pose-inverse", number="2.1", function="pose_inverse_mine(T)")
 def check_pose_inverse(fn):
-    """Exercise ex-02-pose-inverse: ``fn(T)`` (B, 4, 4) -> the inverse rigid transforms (B, 4, 4)."""
+    """``fn(T)`` (B, 4, 4) -> the inverse rigid transforms (B, 4, 4)."""
     T = _seeded_poses(32, 11)
     expected = torch.from_numpy(np.linalg.inv(T.numpy()))
     out = _output(fn(T), (32, 4, 4), "pose_inverse(T)")
     R_t = T[:, :3, :3].transpose(-1, -2)
+    if torch.allclose(out[:, :3, :3], T[:, :3, :3], atol=1e-9):
+        raise AssertionError("the rotation block of the inverse is R^T (the inverse rotation); you kept R")
     if torch.allclose(out[:, :3, 3], -T[:, :3, 3], atol=1e-6):
         raise AssertionError("the translation of the inverse is -R^T t, not -t")
     if torch.allclose(out[:, :3, :3], R_t, atol=1e-9) and torch.allclose(out[:, :3, 3], T[:, :3, 3], atol=1e-9):
@@ -98,9 +45,9 @@ def check_pose_inverse(fn):
     assert_close(out, expected, "pose_inverse(T) vs numpy.linalg.inv", atol=1e-9)
 
 
-@checker(reference=_ref_relative_pose, chapter="02_rigid_motions")
+@checker(chapter=CHAPTER, exercise="ex-02-relative-pose", number="2.2", function="relative_pose_mine(T_i, T_j)")
 def check_relative_pose(fn):
-    """Exercise ex-02-relative-pose: ``fn(T_i, T_j)`` (B, 4, 4) -> the pose of camera j in camera i, inv(T_i) T_j."""
+    """``fn(T_i, T_j)`` (B, 4, 4) -> the pose of camera j in camera i, inv(T_i) T_j."""
     T_i, T_j = _seeded_poses(32, 12), _seeded_poses(32, 13)
     inv = np.linalg.inv
     expected = torch.from_numpy(inv(T_i.numpy()) @ T_j.numpy())
@@ -115,9 +62,9 @@ def check_relative_pose(fn):
                  "relative_pose(T_i, T_i) (must be the identity)", atol=1e-9)
 
 
-@checker(reference=_ref_cambridge_to_T_wc, chapter="02_rigid_motions")
+@checker(chapter=CHAPTER, exercise="ex-02-cambridge", number="2.3", function="cambridge_to_T_wc(c, q_cw)")
 def check_cambridge_to_T_wc(fn):
-    """Exercise ex-02-cambridge: ``fn(c, q_cw)``, centre (3,) and world-to-camera wxyz quaternion (4,) -> T_wc (4, 4)."""
+    """``fn(c, q_cw)``, centre (3,) and world-to-camera wxyz quaternion (4,) -> T_wc (4, 4)."""
     rng = np.random.default_rng(14)
     for k in range(8):
         c = rng.normal(scale=20.0, size=3)
@@ -136,9 +83,9 @@ def check_cambridge_to_T_wc(fn):
         assert_close(out, torch.from_numpy(expected), f"cambridge_to_T_wc(c, q_cw) for line {k}", atol=1e-9)
 
 
-@checker(reference=_ref_camera_centre, chapter="02_rigid_motions")
+@checker(chapter=CHAPTER, exercise="ex-02-camera-centre", number="2.4", function="camera_centre(T_cw)")
 def check_camera_centre(fn):
-    """Exercise ex-02-camera-centre: ``fn(T_cw)`` (B, 4, 4), world-to-camera -> camera centres in the world (B, 3)."""
+    """``fn(T_cw)`` (B, 4, 4), world-to-camera -> camera centres in the world (B, 3)."""
     T_cw = _seeded_poses(32, 15)
     expected = torch.from_numpy(np.linalg.inv(T_cw.numpy())[:, :3, 3].copy())
     out = _output(fn(T_cw), (32, 3), "camera_centre(T_cw)")

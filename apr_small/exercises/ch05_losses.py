@@ -13,17 +13,17 @@ import torch
 
 from ..geometry import pose_inverse, pose_matrix, quat_canonical, quat_from_axis_angle, random_quat
 from ..losses import HomoscedasticLoss, posenet_loss
-from . import assert_close, checker
+from . import as_tensor, assert_close, checker, output_tensor
 
 CHAPTER = "05_losses"
 
 
 def _scalar(value, what: str) -> torch.Tensor:
     """The reader's answer as a 0-d float64 tensor, or an AssertionError naming the problem."""
-    v = torch.as_tensor(value)
+    v = as_tensor(value, what)
     if v.numel() != 1:
         raise AssertionError(f"{what}: expected a single number, got shape {tuple(v.shape)}")
-    return v.reshape(()).to(torch.float64)
+    return output_tensor(v.reshape(()), (), what)
 
 
 def _random_poses(g: torch.Generator, B: int, t_scale: float = 1.0) -> dict:
@@ -34,17 +34,9 @@ def _random_poses(g: torch.Generator, B: int, t_scale: float = 1.0) -> dict:
 # ----------------------------------------------------------------------------- Exercise 5.1
 
 
-def _ref_posenet_loss(pred, target, beta):
-    """Eq. (eq-05-posenet): batch mean of ``||t_hat - t||_2 + beta ||q_hat/||q_hat|| - q||_2``,
-    with the target quaternion in the hemisphere ``w >= 0``. pred, target: dicts of (B, 3), (B, 4)."""
-    q = quat_canonical(target["q"] / target["q"].norm(dim=-1, keepdim=True))
-    q_hat = pred["q"] / pred["q"].norm(dim=-1, keepdim=True)
-    return ((pred["t"] - target["t"]).norm(dim=-1) + beta * (q_hat - q).norm(dim=-1)).mean()
-
-
-@checker(reference=_ref_posenet_loss, chapter=CHAPTER)
+@checker(chapter=CHAPTER, exercise="ex-05-posenet", number="5.1", function="posenet_loss_mine(pred, target, beta)")
 def check_posenet_loss(fn):
-    """Exercise 5.1: the PoseNet loss with a fixed beta (batch mean, prediction normalised)."""
+    """The PoseNet loss with a fixed beta (batch mean, prediction normalised)."""
     g = torch.Generator().manual_seed(0)
     for B, beta in ((1, 1.0), (5, 10.0), (8, 500.0)):
         target = _random_poses(g, B)
@@ -60,19 +52,24 @@ def check_posenet_loss(fn):
     got = _scalar(fn(pred, {"t": target["t"], "q": -quat_canonical(target["q"])}, 100.0), "posenet loss")
     assert_close(got, torch.zeros((), dtype=torch.float64),
                  "posenet loss of a perfect prediction whose target is given as -q", atol=1e-8)
+    # a prediction in the other hemisphere (w < 0) is penalised: the flip is of the target
+    # only, so the loss is not sign-invariant in the prediction
+    flipped = {"t": target["t"].clone(), "q": -quat_canonical(target["q"])}
+    expected = posenet_loss(flipped, target, beta=100.0).double()
+    got = _scalar(fn(flipped, target, 100.0), "posenet loss of a prediction -q")
+    if abs(float(got)) < 1e-6 < float(expected):
+        raise AssertionError("a prediction -q_hat costs nothing in your loss: that is the sign-invariant "
+                             "min(||q_hat - q||, ||q_hat + q||). This exercise asks for the loss of the book's "
+                             "equation: flip the target to w >= 0 and keep ||q_hat - q||")
+    assert_close(got, expected, "posenet loss of a prediction in the w < 0 hemisphere", atol=1e-8)
 
 
 # ----------------------------------------------------------------------------- Exercise 5.2
 
 
-def _ref_homoscedastic_loss(r_t, r_q, s_t, s_q):
-    """Eq. (eq-05-homoscedastic): ``r_t exp(-s_t) + s_t + r_q exp(-s_q) + s_q`` (tensors, broadcast)."""
-    return r_t * torch.exp(-s_t) + s_t + r_q * torch.exp(-s_q) + s_q
-
-
-@checker(reference=_ref_homoscedastic_loss, chapter=CHAPTER)
+@checker(chapter=CHAPTER, exercise="ex-05-homoscedastic", number="5.2", function="homoscedastic_mine(r_t, r_q, s_t, s_q)")
 def check_homoscedastic_loss(fn):
-    """Exercise 5.2: the learned-weight loss for given residuals and log-variances, and its gradient."""
+    """The learned-weight loss for given residuals and log-variances, and its gradient."""
     g = torch.Generator().manual_seed(1)
     module = HomoscedasticLoss(0.0, 0.0).double()
     for s_t0, s_q0 in ((0.0, -3.0), (1.0, -3.0), (-1.5, -4.5), (0.3, 2.0)):
@@ -91,7 +88,7 @@ def check_homoscedastic_loss(fn):
         if not (torch.is_tensor(got) and got.requires_grad):
             raise AssertionError(f"{what}: the result must be a tensor that depends on s_t and s_q "
                                  "(use torch.exp, not math.exp) so that they can be learned")
-        d_t, d_q = torch.autograd.grad(got_s, (s_t, s_q))
+        d_t, d_q = torch.autograd.grad(got.reshape(()), (s_t, s_q))
         assert_close(d_t, 1 - r_t * math.exp(-s_t0), f"d loss / d s_t at s_t={s_t0}", atol=1e-9)
         assert_close(d_q, 1 - r_q * math.exp(-s_q0), f"d loss / d s_q at s_q={s_q0}", atol=1e-9)
 
@@ -99,14 +96,9 @@ def check_homoscedastic_loss(fn):
 # ----------------------------------------------------------------------------- Exercise 5.3
 
 
-def _ref_optimal_log_variance(residuals):
-    """Theorem thm-05-homoscedastic: ``argmin_s mean(r) exp(-s) + s = log(mean(r))`` (a float)."""
-    return math.log(float(torch.as_tensor(residuals, dtype=torch.float64).mean()))
-
-
-@checker(reference=_ref_optimal_log_variance, chapter=CHAPTER)
+@checker(chapter=CHAPTER, exercise="ex-05-optimal-s", number="5.3", function="optimal_log_scale(residuals)")
 def check_optimal_log_variance(fn):
-    """Exercise 5.3: the minimiser s* of the homoscedastic term for a set of residuals."""
+    """The minimiser s* of the homoscedastic term for a set of residuals."""
     g = torch.Generator().manual_seed(2)
     for n, scale in ((1, 0.5), (10, 0.02), (200, 3.0), (50, 1.0)):
         r = torch.rand(n, generator=g, dtype=torch.float64) * scale + 1e-3
@@ -121,20 +113,7 @@ def check_optimal_log_variance(fn):
                      atol=1e-6)
 
 
-# ----------------------------------------------------------------------------- Exercise 5.4
-
-
-def _ref_homography_closed_form(R, t, x_min, x_max):
-    """Closed form of Eq. (5) of CoHatNet for one relative motion: R (3, 3), t (3,), n = (0, 0, -1).
-
-    ``||I - R||_F^2 + 2 t^T (I - R) n ln(x_max/x_min)/(x_max - x_min) + ||t||^2 / (x_min x_max)``.
-    """
-    R = torch.as_tensor(R, dtype=torch.float64)
-    t = torch.as_tensor(t, dtype=torch.float64)
-    n = torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64)
-    A = torch.eye(3, dtype=torch.float64) - R
-    mean_inv = math.log(x_max / x_min) / (x_max - x_min)
-    return (A ** 2).sum() + 2 * (t @ A @ n) * mean_inv + (t @ t) / (x_min * x_max)
+# ----------------------------------------------------------------------------- Exercise 5.5
 
 
 def _numeric_homography(R, t, x_min, x_max, n_nodes: int = 64):
@@ -151,9 +130,9 @@ def _numeric_homography(R, t, x_min, x_max, n_nodes: int = 64):
     return torch.tensor(0.5 * total, dtype=torch.float64)  # (b-a)/2 * sum / (b-a)
 
 
-@checker(reference=_ref_homography_closed_form, chapter=CHAPTER)
+@checker(chapter=CHAPTER, exercise="ex-05-homography", number="5.5", function="homography_closed(R, t, x_min, x_max)")
 def check_homography_closed_form(fn):
-    """Exercise 5.4: the closed form of the homography loss, against a numerical integral."""
+    """The closed form of the homography loss, against a numerical integral."""
     g = torch.Generator().manual_seed(3)
     cases = []
     for k in range(4):  # random relative motions, different depth ranges

@@ -1,16 +1,29 @@
-"""Checkers for the exercises of chapter 6 (PoseNet and image-retrieval baselines)."""
+"""Checkers for the exercises of chapter 6 (PoseNet and image-retrieval baselines).
+
+Expected answers come from :func:`apr_small.geometry.rotation_error_deg`, SciPy (a k-d
+tree for the nearest neighbours, ``Rotation.mean`` for the weighted quaternion average),
+NumPy and the parameters of :class:`apr_small.models.posenet.PoseHead`.
+"""
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
-from ..geometry import quat_canonical, quat_from_axis_angle, quat_mul, random_quat, rotation_error_deg
+from ..geometry import quat_from_axis_angle, quat_mul, random_quat, rotation_error_deg
 from ..models.posenet import PoseHead
 from . import assert_close, checker
 
 CHAPTER = "06_posenet_and_retrieval"
+
+
+def _from_scipy(r: Rotation) -> torch.Tensor:
+    """The wxyz quaternion (4,) of one scipy rotation (scipy stores xyzw)."""
+    return torch.from_numpy(r.as_quat()[[3, 0, 1, 2]].copy())
 
 
 def _pair(out, what: str):
@@ -23,21 +36,9 @@ def _pair(out, what: str):
 # ----------------------------------------------------------------------------- 6.1 median errors
 
 
-def _ref_median_errors(t_pred, q_pred, t_true, q_true):
-    """Median translation error (m) and median rotation error (deg) of (N, 3)/(N, 4) poses.
-
-    ``||t_hat - t||_2`` and ``2 acos(|<q_hat, q>|)`` per frame (DESIGN.md); the median of an
-    even count is the mean of the two middle values.
-    """
-    te = (t_pred - t_true).norm(dim=-1)
-    dot = (q_pred * q_true).sum(-1).abs().clamp(max=1.0)
-    re = torch.rad2deg(2 * torch.acos(dot))
-    return float(te.quantile(0.5)), float(re.quantile(0.5))
-
-
-@checker(reference=_ref_median_errors, chapter=CHAPTER)
+@checker(chapter=CHAPTER, exercise="ex-06-median-errors", number="6.1", function="median_errors(t_pred, q_pred, t_true, q_true)")
 def check_median_errors(fn):
-    """Exercise 6.1: median translation and rotation errors from predictions."""
+    """Median translation and rotation errors from predictions."""
     g = torch.Generator().manual_seed(0)
     for n in (9, 10):  # odd and even counts
         t_true = torch.randn(n, 3, generator=g, dtype=torch.float64)
@@ -47,11 +48,21 @@ def check_median_errors(fn):
         angle = torch.rand(n, generator=g, dtype=torch.float64) * 0.6
         q_pred = quat_mul(q_true, quat_from_axis_angle(axis, angle))
         q_pred[::3] = -q_pred[::3]  # q and -q are the same rotation
+        # exact hits whose <q_hat, q> rounds to just above 1 in float64: acos needs a clamp
+        above_one = ((q_true * q_true).sum(-1) > 1.0).nonzero().flatten()
+        q_pred[above_one] = q_true[above_one]
         te = (t_pred - t_true).norm(dim=-1)
         re = rotation_error_deg(q_pred, q_true)
         expected = torch.stack([te.quantile(0.5), re.quantile(0.5)])
         out = _pair(fn(t_pred.clone(), q_pred.clone(), t_true.clone(), q_true.clone()), "median_errors(...)")
         got = torch.as_tensor([float(v) for v in out], dtype=torch.float64)
+        if not bool(torch.isfinite(got).all()):
+            raise AssertionError(f"median errors (N = {n}) are NaN: a prediction equal to its target can give "
+                                 "|<q_hat, q>| just above 1, where acos is NaN; clamp it to at most 1")
+        no_abs = torch.rad2deg(2 * torch.acos((q_pred * q_true).sum(-1).clamp(-1, 1))).quantile(0.5)
+        if abs(float(got[1]) - float(no_abs)) < 1e-4 < abs(float(no_abs) - float(expected[1])):
+            raise AssertionError("the rotation error of q_hat = -q (the same rotation) is 0, not 360 degrees: "
+                                 "use the absolute value |<q_hat, q>|")
         assert_close(got[:1], expected[:1], f"median translation error (N = {n})", atol=1e-6)
         assert_close(got[1:], expected[1:], f"median rotation error in degrees (N = {n}; "
                      "remember |<q_hat, q>| and degrees)", atol=1e-4)
@@ -60,20 +71,15 @@ def check_median_errors(fn):
 # ----------------------------------------------------------------------------- 6.2 nearest neighbours
 
 
-def _ref_nearest_neighbour(test_desc, train_desc, k):
-    """Indices (M, k) of the ``k`` training descriptors closest (Euclidean) to each test row, nearest first."""
-    d = torch.cdist(test_desc, train_desc)
-    return d.topk(k, dim=1, largest=False).indices
-
-
-@checker(reference=_ref_nearest_neighbour, chapter=CHAPTER)
+@checker(chapter=CHAPTER, exercise="ex-06-nearest", number="6.2", function="nearest(test_desc, train_desc, k)")
 def check_nearest_neighbour(fn):
-    """Exercise 6.2: nearest training images in descriptor space."""
+    """Nearest training images in descriptor space."""
     g = torch.Generator().manual_seed(1)
     train = torch.nn.functional.normalize(torch.randn(40, 16, generator=g, dtype=torch.float64), dim=1)
     test = torch.nn.functional.normalize(torch.randn(7, 16, generator=g, dtype=torch.float64), dim=1)
+    tree = cKDTree(train.numpy())
     for k in (1, 3):
-        expected = _ref_nearest_neighbour(test, train, k)
+        expected = torch.from_numpy(tree.query(test.numpy(), k=k)[1].reshape(len(test), k)).long()
         got = torch.as_tensor(fn(test.clone(), train.clone(), k))
         if got.shape != expected.shape:
             raise AssertionError(f"indices for k = {k}: expected shape {tuple(expected.shape)}, got {tuple(got.shape)}")
@@ -86,19 +92,9 @@ def check_nearest_neighbour(fn):
 # ----------------------------------------------------------------------------- 6.3 top-k interpolation
 
 
-def _ref_topk_interpolation(t_k, q_k, w):
-    """Weighted pose interpolation of K retrieved poses: t (3,) = sum w_i t_i / sum w_i, and the
-    weighted quaternion average q (4,) (largest eigenvector of sum w_i q_i q_i^T), w >= 0."""
-    w = w / w.sum()
-    t = (w[:, None] * t_k).sum(0)
-    M = torch.einsum("k,ki,kj->ij", w, q_k, q_k)
-    q = torch.linalg.eigh(M).eigenvectors[:, -1]
-    return t, quat_canonical(q)
-
-
-@checker(reference=_ref_topk_interpolation, chapter=CHAPTER)
+@checker(chapter=CHAPTER, exercise="ex-06-topk", number="6.3", function="interpolate(t_k, q_k, w)")
 def check_topk_interpolation(fn):
-    """Exercise 6.3: interpolate the poses of the k retrieved images (translation and quaternion)."""
+    """Interpolate the poses of the k retrieved images (translation and quaternion)."""
     g = torch.Generator().manual_seed(2)
     for K in (1, 4, 5):
         centre = random_quat(1, generator=g, dtype=torch.float64)[0]
@@ -108,7 +104,9 @@ def check_topk_interpolation(fn):
         q_k[1::2] = -q_k[1::2]  # the retrieved poses come with either sign
         t_k = torch.randn(K, 3, generator=g, dtype=torch.float64)
         w = torch.rand(K, generator=g, dtype=torch.float64) + 0.1
-        t_ref, q_ref = _ref_topk_interpolation(t_k, q_k, w)
+        t_ref = torch.from_numpy(np.average(t_k.numpy(), axis=0, weights=w.numpy()))
+        # scipy's weighted rotation mean: the largest eigenvector of sum_i w_i q_i q_i^T (Markley et al.)
+        q_ref = _from_scipy(Rotation.from_quat(q_k.numpy()[:, [1, 2, 3, 0]]).mean(weights=w.numpy()))
         t, q = _pair(fn(t_k.clone(), q_k.clone(), w.clone()), "topk_interpolation(t_k, q_k, w)")
         assert_close(t, t_ref, f"interpolated translation (K = {K}; weights normalised?)", atol=1e-6)
         q = torch.as_tensor(q, dtype=torch.float64)
@@ -125,14 +123,9 @@ def check_topk_interpolation(fn):
 # ----------------------------------------------------------------------------- 6.4 head parameters
 
 
-def _ref_posehead_params(in_features, feat_dim):
-    """Parameters of PoseNet's head: FC (in -> feat_dim) and the t (3) and q (4) regressors, with biases."""
-    return in_features * feat_dim + feat_dim + feat_dim * 3 + 3 + feat_dim * 4 + 4
-
-
-@checker(reference=_ref_posehead_params, chapter=CHAPTER)
+@checker(chapter=CHAPTER, exercise="ex-06-head", number="6.4", function="head_params(C, F)")
 def check_posehead_params(fn):
-    """Exercise 6.4: count the parameters of the PoseNet head."""
+    """Count the parameters of the PoseNet head."""
     for c, f in ((128, 256), (512, 2048), (7, 3)):
         expected = sum(p.numel() for p in PoseHead(c, f, 0.5).parameters())
         got = fn(c, f)

@@ -1,20 +1,24 @@
 """Checkers for the code exercises of chapter 7 (attention blocks).
 
 Each checker builds seeded inputs and compares the reader's function with an answer
-computed independently of the reader's code: the SE checker with
+computed without a copy of the solution: the SE checker with
 :class:`apr_small.models.blocks.SqueezeExcitation` driven with the same weights, the
-position-attention and branch-softmax checkers with explicit loops, and the
-receptive-field checker with hand-derived values that it confirms by measurement (the
-support of the gradient of one output pixel through a real stack of convolutions).
+position-attention checker with PyTorch's ``scaled_dot_product_attention`` (scale 1), the
+branch-softmax checker with :class:`apr_small.models.blocks.CascadeAttention` fed the
+given branch features and weights, and the receptive-field checker with values worked
+out by hand that it confirms by measurement (the support of the gradient of one output
+pixel through a real stack of convolutions).
 """
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn as nn
 
-from ..models.blocks import SqueezeExcitation
-from . import assert_close, checker
+from ..models.blocks import CascadeAttention, SqueezeExcitation
+from . import assert_close, checker, output_tensor as _output
 
 __all__ = ["check_se_excitation", "check_position_attention", "check_dilated_receptive_field",
            "check_branch_softmax"]
@@ -22,35 +26,44 @@ __all__ = ["check_se_excitation", "check_position_attention", "check_dilated_rec
 CHAPTER = "07_attention"
 
 
-def _output(x, shape, what: str) -> torch.Tensor:
-    """The reader's answer as a float64 tensor of ``shape``, or an AssertionError saying why not."""
-    try:
-        t = torch.as_tensor(x)
-    except Exception as err:  # None, a list of tensors, ...
-        raise AssertionError(f"{what}: expected a tensor of shape {tuple(shape)}, got {type(x).__name__} ({err})")
-    if tuple(t.shape) != tuple(shape):
-        raise AssertionError(f"{what}: expected shape {tuple(shape)}, got {tuple(t.shape)}")
-    t = t.detach().to(torch.float64)
-    if not bool(torch.isfinite(t).all()):
-        raise AssertionError(f"{what}: some entries are NaN or infinite")
-    return t
+# ----------------------------------------------------------------------------- helpers
+
+
+def _sdpa(q, k, v):
+    """PyTorch's attention (unscaled) in the exercise's layout: q, k (B, C', N), v (B, C, N) -> (B, C, N)."""
+    out = torch.nn.functional.scaled_dot_product_attention(
+        q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2), scale=1.0)
+    return out.transpose(1, 2)
+
+
+class _Given(nn.Module):
+    """A stand-in branch (convolution or SE module) that returns a given tensor."""
+
+    def __init__(self, value: torch.Tensor):
+        super().__init__()
+        self.value = value
+
+    def forward(self, _x):
+        return self.value
+
+
+def _cascade_attention_output(feats, v):
+    """:class:`apr_small.models.blocks.CascadeAttention` run with branch features ``feats``
+    (B, K, C', H, W) and SE weights ``v`` (B, K, C') put in place of its convolutions and SE modules."""
+    b, k, c, h, w = feats.shape
+    cam = CascadeAttention(k * c, kernels=(3,) * k, groups=(1,) * k, share_se=False).double()
+    cam.convs = nn.ModuleList(_Given(feats[:, i]) for i in range(k))
+    cam.se = nn.ModuleList(_Given(v[:, i, :, None, None]) for i in range(k))
+    with torch.no_grad():
+        return cam(torch.zeros(b, k * c, h, w, dtype=feats.dtype))
 
 
 # ----------------------------------------------------------------------------- SE excitation
 
 
-def _ref_se_excitation(x, W1, b1, W2, b2):
-    """SE channel weights ``s = sigmoid(W2 relu(W1 GAP(x) + b1) + b2)``: x (B, C, H, W) -> (B, C).
-
-    Eqs. (2)-(3) of Hu et al. 2018; ``W1`` (C/r, C), ``W2`` (C, C/r).
-    """
-    z = x.mean(dim=(2, 3))
-    return torch.sigmoid(torch.relu(z @ W1.T + b1) @ W2.T + b2)
-
-
-@checker(reference=_ref_se_excitation, chapter=CHAPTER)
+@checker(chapter=CHAPTER, exercise="ex-07-se", number="7.1", function="se_excitation(x, W1, b1, W2, b2)")
 def check_se_excitation(fn):
-    """Exercise 7.1: the excitation weights of a squeeze-and-excitation block."""
+    """The excitation weights of a squeeze-and-excitation block."""
     g = torch.Generator().manual_seed(71)
     for b, c, r, h, w in ((2, 16, 4, 5, 7), (3, 8, 8, 4, 4)):
         x = torch.randn(b, c, h, w, generator=g, dtype=torch.float64) + 0.3
@@ -70,70 +83,36 @@ def check_se_excitation(fn):
 # ----------------------------------------------------------------------------- position attention
 
 
-def _ref_position_attention(q, k, v):
-    """DANet position attention without the residual: ``out_j = sum_i softmax_i(q_j . k_i) v_i``.
-
-    q, k (B, C', N), v (B, C, N) -> out (B, C, N). Eqs. (8)-(9) of CA-Net (with gamma = 1, no + X).
-    """
-    attn = torch.softmax(q.transpose(1, 2) @ k, dim=-1)   # (B, N, N): [b, j, i]
-    return v @ attn.transpose(1, 2)
-
-
-def _loop_position_attention(q, k, v):
-    """The same thing, one query position at a time (the checker's independent oracle)."""
-    b, _, n = q.shape
-    out = torch.zeros(b, v.shape[1], n, dtype=v.dtype)
-    for bi in range(b):
-        for j in range(n):
-            e = torch.stack([torch.dot(q[bi, :, j], k[bi, :, i]) for i in range(n)])
-            m = torch.exp(e - e.max())
-            m = m / m.sum()
-            out[bi, :, j] = sum(m[i] * v[bi, :, i] for i in range(n))
-    return out
-
-
-@checker(reference=_ref_position_attention, chapter=CHAPTER)
+@checker(chapter=CHAPTER, exercise="ex-07-pam", number="7.2", function="position_attention(q, k, v)")
 def check_position_attention(fn):
-    """Exercise 7.2: ``softmax(Q^T K)`` applied to the values, on a tiny tensor."""
+    """``softmax(Q^T K)`` applied to the values, on a tiny tensor."""
     g = torch.Generator().manual_seed(72)
     b, cq, c, n = 2, 3, 5, 6
     q = torch.randn(b, cq, n, generator=g, dtype=torch.float64)
     k = torch.randn(b, cq, n, generator=g, dtype=torch.float64)
     v = torch.randn(b, c, n, generator=g, dtype=torch.float64)
-    expected = _loop_position_attention(q, k, v)
+    expected = _sdpa(q, k, v)
     got = _output(fn(q, k, v), (b, c, n), "position_attention(q (2,3,6), k (2,3,6), v (2,5,6))")
     # a common slip: the softmax over the wrong axis (columns instead of rows)
-    wrong_axis = v @ torch.softmax(q.transpose(1, 2) @ k, dim=1).transpose(1, 2)
+    eye = torch.eye(n, dtype=torch.float64).expand(b, n, n)
+    wrong_axis = v @ torch.nn.functional.scaled_dot_product_attention(   # [b, i, j] = softmax_j(k_i . q_j)
+        k.transpose(1, 2), q.transpose(1, 2), eye, scale=1.0)
     if torch.allclose(got, wrong_axis, atol=1e-8) and not torch.allclose(got, expected, atol=1e-8):
         raise AssertionError("the softmax runs over the query axis j; it must run over the attended "
                              "positions i, so that each query's weights sum to 1")
     assert_close(got, expected, "position_attention(q, k, v)", atol=1e-8)
     # large energies: a naive exp() overflows, a stable softmax does not
     big = _output(fn(40 * q, 40 * k, v), (b, c, n), "position_attention(40 q, 40 k, v)")
-    assert_close(big, _loop_position_attention(40 * q, 40 * k, v), "position_attention(40 q, 40 k, v)", atol=1e-6)
+    assert_close(big, _sdpa(40 * q, 40 * k, v), "position_attention(40 q, 40 k, v)", atol=1e-6)
 
 
 # ----------------------------------------------------------------------------- receptive field
 
 
-def _ref_dilated_receptive_field(kernels, dilations, strides=None):
-    """Receptive field (pixels, one side) of a stack of convolutions.
-
-    ``r = 1 + sum_l (k_l - 1) d_l prod_{m<l} s_m`` for kernel sizes ``k_l``, dilations
-    ``d_l`` and strides ``s_l`` (default 1).
-    """
-    strides = [1] * len(kernels) if strides is None else list(strides)
-    r, jump = 1, 1
-    for k, d, s in zip(kernels, dilations, strides):
-        r += (k - 1) * d * jump
-        jump *= s
-    return r
-
-
 def _measured_receptive_field(kernels, dilations, strides=None) -> int:
     """Width of the input region that reaches the centre output pixel, measured with autograd."""
     strides = [1] * len(kernels) if strides is None else list(strides)
-    size = 1 + 2 * _ref_dilated_receptive_field(kernels, dilations, strides)
+    size = 1 + 2 * sum(k * d for k, d in zip(kernels, dilations)) * math.prod(strides)  # wide enough
     x = torch.zeros(1, 1, size, size, dtype=torch.float64, requires_grad=True)
     y = x
     for k, d, s in zip(kernels, dilations, strides):
@@ -146,9 +125,9 @@ def _measured_receptive_field(kernels, dilations, strides=None) -> int:
     return int(cols.max() - cols.min() + 1)
 
 
-@checker(reference=_ref_dilated_receptive_field, chapter=CHAPTER)
+@checker(chapter=CHAPTER, exercise="ex-07-rf", number="7.3", function="receptive_field(kernels, dilations, strides=None)")
 def check_dilated_receptive_field(fn):
-    """Exercise 7.3: the receptive field of a stack of (dilated, strided) convolutions."""
+    """The receptive field of a stack of (dilated, strided) convolutions."""
     cases = [
         (([3], [1]), None, 3),
         (([3], [2]), None, 5),
@@ -171,37 +150,21 @@ def check_dilated_receptive_field(fn):
 # ----------------------------------------------------------------------------- branch softmax
 
 
-def _ref_branch_softmax(feats, v):
-    """Pyramid-split re-weighting, Eqs. (5)-(7) of CA-Net.
-
-    feats (B, K, C', H, W) branch features ``F_i``, v (B, K, C') weight vectors ``V_i``
-    -> ``Concat_i(F_i * softmax_i(V_i))`` (B, K * C', H, W); the softmax runs across the
-    K branches, separately for every channel.
-    """
-    att = torch.softmax(v, dim=1)[..., None, None]
-    return (feats * att).flatten(1, 2)
-
-
-@checker(reference=_ref_branch_softmax, chapter=CHAPTER)
+@checker(chapter=CHAPTER, exercise="ex-07-branch", number="7.4", function="branch_softmax(feats, v)")
 def check_branch_softmax(fn):
-    """Exercise 7.4: the softmax across scales and the concatenation of pyramid split attention."""
+    """The softmax across scales and the concatenation of pyramid split attention."""
     g = torch.Generator().manual_seed(74)
     b, k, c, h, w = 2, 4, 3, 5, 4
     feats = torch.randn(b, k, c, h, w, generator=g, dtype=torch.float64)
     v = torch.randn(b, k, c, generator=g, dtype=torch.float64)
-    # oracle: an explicit loop over batch, branch and channel
-    expected = torch.zeros(b, k * c, h, w, dtype=torch.float64)
-    for bi in range(b):
-        for ch in range(c):
-            e = torch.exp(v[bi, :, ch])
-            for i in range(k):
-                expected[bi, i * c + ch] = feats[bi, i, ch] * e[i] / e.sum()
+    expected = _cascade_attention_output(feats, v)
     got = _output(fn(feats, v), (b, k * c, h, w), "branch_softmax(feats (2,4,3,5,4), v (2,4,3))")
     per_channel = (feats * torch.softmax(v, dim=2)[..., None, None]).flatten(1, 2)
     if torch.allclose(got, per_channel, atol=1e-8):
         raise AssertionError("the softmax ran across channels; it must run across the K branches "
                              "(dim 1), so that each channel's K weights sum to 1")
+    channel_major = expected.reshape(b, k, c, h, w).transpose(1, 2).reshape(b, k * c, h, w)
+    if torch.allclose(got, channel_major, atol=1e-8):
+        raise AssertionError("the weights are right but the channels are interleaved: concatenate branch "
+                             "by branch (all C' channels of branch 0 first)")
     assert_close(got, expected, "branch_softmax(feats, v)", atol=1e-8)
-    # order of the concatenation: branch 0's channels first
-    assert_close(got[:, :c], feats[:, 0] * torch.softmax(v, dim=1)[:, 0, :, None, None],
-                 "the first C' output channels (branch 0)", atol=1e-8)

@@ -1,18 +1,15 @@
 """Checkers for the code exercises of chapter 8 (CA-Net: cascade and dual-stream attention).
 
-Each checker builds seeded inputs and compares the reader's function with an answer
-computed independently: from the modules of :mod:`apr_small.models.blocks` loaded with
-the same weights, from :class:`apr_small.losses.HomoscedasticLoss`, or from the closed
-formula of the paper.
+Each checker builds seeded inputs and compares the reader's function with an answer it
+holds no copy of: the modules of :mod:`apr_small.models.blocks` loaded with the same
+weights, :class:`apr_small.losses.HomoscedasticLoss`, or values computed once and stored.
 """
 
 from __future__ import annotations
 
-import math
-
 import torch
 
-from . import assert_close, checker
+from . import as_tensor as _tensor, assert_close, checker
 
 __all__ = ["check_cam_weight_bounds", "check_psa_groups", "check_cam_conv_params",
            "check_dam_forward", "check_canet_loss"]
@@ -20,51 +17,34 @@ __all__ = ["check_cam_weight_bounds", "check_psa_groups", "check_cam_conv_params
 CHAPTER = "08_canet"
 
 
-def _tensor(x, what: str) -> torch.Tensor:
-    try:
-        return torch.as_tensor(x)
-    except Exception as err:  # a list of tensors, None, ...
-        raise AssertionError(f"{what}: expected a tensor, got {type(x).__name__} ({err})")
+# ----------------------------------------------------------------------------- paper Eq. 5
+
+# (inf, sup) of one branch's weight softmax_i(V) over V in (0, 1)^K, computed once at the
+# corners of the cube (one V_i at 1 and the rest at 0, and the reverse) and stored
+_CAM_WEIGHT_BOUNDS = {
+    2: (0.2689414213699951, 0.731058578630005),
+    4: (0.10923177257303593, 0.4753668864186717),
+    6: (0.0685334768046056, 0.3521874283517515),
+}
 
 
-# ----------------------------------------------------------------------------- Eq. (5)
-
-
-def _ref_cam_weight_bounds(k):
-    """Range of a CAM branch weight, Eq. (5) with SE outputs ``V_i in (0, 1)``.
-
-    The largest weight has ``V_i -> 1`` and all others ``-> 0``: ``e / (e + K - 1)``; the
-    smallest the reverse: ``1 / (1 + (K - 1) e)``. Returns ``(low, high)``.
-    """
-    e = math.e
-    return 1.0 / (1.0 + (k - 1) * e), e / (e + k - 1)
-
-
-@checker(reference=_ref_cam_weight_bounds, chapter=CHAPTER)
+@checker(chapter=CHAPTER, exercise="ex-08-bounds", number="8.1",
+         function="cam_weight_bounds(K)")
 def check_cam_weight_bounds(fn):
-    """Exercise 8.1: how far the softmax across scales (Eq. 5) can favour one kernel size."""
-    for k in (2, 4, 6):
-        # the extremes, approached by the softmax of sigmoid outputs pushed to 0 and 1
-        one_up = torch.zeros(k, dtype=torch.float64)
-        one_up[0] = 1.0                       # one branch at V = 1, the others at 0: its weight is the largest
-        high = torch.softmax(one_up, dim=0)[0]
-        low = torch.softmax(1.0 - one_up, dim=0)[0]   # one branch at 0, the others at 1: the smallest
-        expected = torch.stack([low, high])
+    """How far the softmax across scales (paper Eq. 5) can favour one kernel size."""
+    for k, expected in _CAM_WEIGHT_BOUNDS.items():
         out = _tensor(fn(k), f"cam_weight_bounds({k})")
-        assert_close(out.to(torch.float64).reshape(-1), expected, f"(low, high) for K={k} branches", atol=1e-9)
+        assert_close(out.to(torch.float64).reshape(-1), torch.tensor(expected, dtype=torch.float64),
+                     f"(low, high) for K={k} branches", atol=1e-9)
 
 
 # ----------------------------------------------------------------------------- group rule
 
 
-def _ref_psa_groups(kernels):
-    """CA-Net's group rule ``G = 2^((S - 1) / 2)`` per kernel size ``S``, as a tuple of ints."""
-    return tuple(2 ** ((s - 1) // 2) for s in kernels)
-
-
-@checker(reference=_ref_psa_groups, chapter=CHAPTER)
+@checker(chapter=CHAPTER, exercise="ex-08-groups", number="8.2",
+         function="psa_groups(kernels)")
 def check_psa_groups(fn):
-    """Exercise 8.2: group counts of the four CAM branches from ``G = 2^((S-1)/2)``."""
+    """Group counts of the four CAM branches from ``G = 2^((S-1)/2)``."""
     for kernels, expected in (((3, 5, 7, 9), (2, 4, 8, 16)), ((1, 3), (1, 2)), ((11,), (32,))):
         out = _tensor(fn(kernels), f"groups for kernels {kernels}")
         assert_close(out, torch.tensor(expected), f"groups for kernels {kernels}", atol=0, rtol=0)
@@ -73,15 +53,10 @@ def check_psa_groups(fn):
 # ----------------------------------------------------------------------------- CAM parameters
 
 
-def _ref_cam_conv_params(channels, kernels, groups):
-    """Weights of the K branch convolutions of CAM (Eq. 2): ``sum_i (C'/g_i) s_i^2 C'``, ``C' = C / K``."""
-    cp = channels // len(kernels)
-    return sum((cp // g) * s * s * cp for s, g in zip(kernels, groups))
-
-
-@checker(reference=_ref_cam_conv_params, chapter=CHAPTER)
+@checker(chapter=CHAPTER, exercise="ex-08-groups", number="8.2",
+         function="cam_conv_params(C, kernels, groups)")
 def check_cam_conv_params(fn):
-    """Exercise 8.3: how many weights CAM's four grouped convolutions hold (no bias)."""
+    """How many weights CAM's four grouped convolutions hold (no bias)."""
     from ..models.blocks import CascadeAttention
 
     for c, groups in ((64, (2, 4, 8, 16)), (256, (2, 4, 8, 16)), (32, (1, 2, 4, 8))):
@@ -91,34 +66,13 @@ def check_cam_conv_params(fn):
         assert_close(out, torch.tensor(expected), f"conv parameters of CAM({c}, groups={groups})", atol=0, rtol=0)
 
 
-# ----------------------------------------------------------------------------- Eqs. (8)-(12)
+# ----------------------------------------------------------------------------- paper Eqs. 8-12
 
 
-def _ref_dam_forward(x, w_q, w_k, w_v, gamma, eps, w_fuse, b_fuse):
-    """The dual-stream attention module, Eqs. (8)-(12), with the 1x1 convolutions as matrices.
-
-    x: (B, C, H, W); w_q, w_k: (C', C), w_v: (C, C) (position attention, no bias);
-    gamma, eps: floats; w_fuse: (C_out, C), b_fuse: (C_out,) (the fusion 1x1 convolution).
-    Position: ``m_ji = softmax_i(q_j . k_i)``, ``Y_p = gamma sum_i m_ji v_i + X_j``.
-    Channel (Eq. 10 read literally): ``z_ji = softmax_i(X_i . X_j)``, ``Y_c = eps sum_i z_ji X_i + X_j``.
-    Returns ``w_fuse (Y_p + Y_c) + b_fuse``, (B, C_out, H, W).
-    """
-    b, c, h, w = x.shape
-    f = x.reshape(b, c, h * w)                                        # (B, C, N)
-    q = torch.einsum("dc,bcn->bdn", w_q, f)
-    k = torch.einsum("dc,bcn->bdn", w_k, f)
-    v = torch.einsum("dc,bcn->bdn", w_v, f)
-    m = torch.softmax(torch.einsum("bdj,bdi->bji", q, k), dim=-1)     # (B, N, N)
-    y_p = gamma * torch.einsum("bji,bci->bcj", m, v) + f
-    z = torch.softmax(torch.einsum("bjn,bin->bji", f, f), dim=-1)     # (B, C, C)
-    y_c = eps * torch.einsum("bji,bin->bjn", z, f) + f
-    y = torch.einsum("oc,bcn->bon", w_fuse, y_p + y_c) + b_fuse[None, :, None]
-    return y.reshape(b, -1, h, w)
-
-
-@checker(reference=_ref_dam_forward, chapter=CHAPTER)
+@checker(chapter=CHAPTER, exercise="ex-08-dam", number="8.3",
+         function="dam_forward(x, w_q, w_k, w_v, gamma, eps, w_fuse, b_fuse)")
 def check_dam_forward(fn):
-    """Exercise 8.4: the whole DAM on a tiny tensor, Eqs. (8)-(12)."""
+    """The whole DAM on a tiny tensor (paper Eqs. 8-12)."""
     from ..models.blocks import DualAttention
 
     g = torch.Generator().manual_seed(80)
@@ -145,19 +99,13 @@ def check_dam_forward(fn):
         assert_close(out, expected, f"Y_res = Conv(Y_p + Y_c) with gamma={gamma}, eps={eps}", atol=1e-8, rtol=1e-6)
 
 
-# ----------------------------------------------------------------------------- Eq. (14)
+# ----------------------------------------------------------------------------- paper Eq. 14
 
 
-def _ref_canet_loss(pred, target, beta, gamma):
-    """Eq. (14): ``mean_b ||t - t_hat||_1 e^-beta + beta + mean_b (1 - <q, q_hat>^2) e^-gamma + gamma``."""
-    l_t = (pred["t"] - target["t"]).abs().sum(-1).mean()
-    l_q = (1 - (pred["q"] * target["q"]).sum(-1) ** 2).mean()
-    return l_t * math.exp(-beta) + beta + l_q * math.exp(-gamma) + gamma
-
-
-@checker(reference=_ref_canet_loss, chapter=CHAPTER)
+@checker(chapter=CHAPTER, exercise="ex-08-loss", number="8.4",
+         function="canet_loss_mine(pred, target, beta, gamma)")
 def check_canet_loss(fn):
-    """Exercise 8.5: CA-Net's loss, Eq. (14), for given beta and gamma (batch mean of per-image terms)."""
+    """CA-Net's loss (paper Eq. 14) for given beta and gamma (batch mean of per-image terms)."""
     from ..losses import HomoscedasticLoss
 
     g = torch.Generator().manual_seed(14)
@@ -169,11 +117,30 @@ def check_canet_loss(fn):
     for beta, gamma in ((0.0, -3.0), (1.0, -2.0)):
         ref = HomoscedasticLoss(beta, gamma, rotation="dot", reduction="norm").double()
         with torch.no_grad():
+            l_t, l_q = ref.terms(pred, target)
+            zero = torch.zeros((), dtype=torch.float64)
+            # one term at a time: a perfect translation, then a perfect rotation, then both
+            probes = (
+                ({"t": t, "q": pred["q"]}, ref.combine(zero, l_q), "the rotation term, 1 - <q, q_hat>^2 per "
+                 "image weighted by e^-gamma and averaged over the batch, is wrong"),
+                ({"t": pred["t"], "q": q}, ref.combine(l_t, zero), "the translation term, the L1 norm "
+                 "||t - t_hat||_1 per image weighted by e^-beta and averaged over the batch, is wrong"),
+                (target, ref.combine(zero, zero), "the regularisers + beta + gamma are wrong"),
+            )
+        what = f"CA-Net's loss (paper Eq. 14) with beta={beta}, gamma={gamma}"
+        for probe, expected, which in probes[::-1]:
+            out = _tensor(fn(probe, target, beta, gamma), what)
+            if out.numel() != 1:
+                raise AssertionError(f"{what}: expected a single number, got shape {tuple(out.shape)}")
+            if not torch.allclose(out.reshape(()).to(torch.float64), expected, atol=1e-8):
+                raise AssertionError(f"{what}: {which} (your loss {float(out):.6g}, expected {float(expected):.6g})")
+        with torch.no_grad():
             expected = ref(pred, target)
-        out = _tensor(fn(pred, target, beta, gamma), f"loss(beta={beta}, gamma={gamma})")
-        assert_close(out.reshape(()), expected, f"Eq. (14) with beta={beta}, gamma={gamma}", atol=1e-8)
+        out = _tensor(fn(pred, target, beta, gamma), what)
+        assert_close(out.reshape(()), expected, what, atol=1e-8)
     flipped = {"t": pred["t"], "q": -pred["q"]}
     out = _tensor(fn(flipped, target, 0.0, -3.0), "loss with -q_hat")
     with torch.no_grad():
         expected = HomoscedasticLoss(0.0, -3.0, rotation="dot", reduction="norm").double()(pred, target)
-    assert_close(out.reshape(()), expected, "Eq. (14) must not change when q_hat -> -q_hat", atol=1e-8)
+    assert_close(out.reshape(()), expected, "CA-Net's loss (paper Eq. 14) must not change when q_hat -> -q_hat",
+                 atol=1e-8)
