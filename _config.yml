@@ -3,7 +3,8 @@ author: "The apr_small course team"
 copyright: "2026"
 logo: ""
 only_build_toc_files: true
-exclude_patterns: [_build, .venv, "**.ipynb_checkpoints", ".*", "**/.*", README.md, tests, apr_small]
+# chapters/*.ipynb: the notebooks jupytext pairs with the chapters (jupytext.toml); the .md is the source
+exclude_patterns: [_build, .venv, "**.ipynb_checkpoints", ".*", "**/.*", README.md, tests, apr_small, "chapters/*.ipynb"]
 
 execute:
   # Always execute: outputs can never be stale after apr_small changes.
@@ -41,6 +42,8 @@ sphinx:
     - sphinx_exercise
     - sphinx_proof
     - sphinx-mathjax-offline
+    # per-chapter numbers: Exercise 8.4, Eq. (8.3), Theorem 5.1 (the chapter is the file's NN_ prefix)
+    - apr_small.book_numbering
   config:
     nb_execution_raise_on_error: true
     # No widget scripts from CDNs: the book must work offline; each widget has a static figure beside it.
