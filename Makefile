@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export APR_RESULTS_DIR ?= $(CURDIR)/_build/results
 
-.PHONY: book test student bench clean distclean venv
+.PHONY: book test student grade bench clean distclean venv
 
 venv: $(STAMP)
 
@@ -23,9 +23,18 @@ book: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest
 
-## Student edition: solutions hidden in the HTML, notebooks without solution cells.
+## Student edition (_build/student): notebooks without solutions that read well in plain Jupyter,
+## the HTML book without solutions or instructor pages, and the chapters as an nbgrader course in
+## $(COURSE) (source/ with solutions for you, release/ for the students). See book/instructors.md.
+COURSE ?= _build/course
 student: $(STAMP)
-	$(BIN)/python -m apr_small.student --out _build/student
+	$(BIN)/python -m apr_small.student --out _build/student --nbgrader $(COURSE)
+
+## Autograde $(COURSE)/submitted/*/$(ASSIGNMENT) (e.g. ASSIGNMENT=01_rotations): student code runs
+## with APR_BUDGET=smoke and a time limit per notebook; writes feedback and prints the scores.
+grade: $(STAMP)
+	@test -n "$(ASSIGNMENT)" || { echo "usage: make grade ASSIGNMENT=01_rotations [COURSE=$(COURSE)]"; exit 2; }
+	$(BIN)/python -m apr_small.student.grading $(COURSE) $(ASSIGNMENT)
 
 bench: $(STAMP)
 	$(BIN)/python -m apr_small.bench

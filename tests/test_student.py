@@ -31,6 +31,7 @@ See {doc}`../book/instructors` and {cite:t}`kendall2015posenet`.
 ```{code-cell} ipython3
 x = 1
 from myst_nb import glue
+from apr_small.exercises import check_quat_mul
 glue("answer", 0.123456, display=False)
 ```
 
@@ -105,7 +106,7 @@ y = 2
 '''
 
 BIB = "@article{kendall2015posenet, author = {Kendall, Alex and Grimes, Matthew and Cipolla, Roberto}, " \
-      "title = {PoseNet}, year = {2015}}\n"
+      "title = {PoseNet}, journal = {ICCV}, year = {2015}}\n"
 
 
 def make_book(tmp_path: Path) -> Path:

@@ -237,9 +237,12 @@ def autograde(course: Path, assignment: str, students: list[str] | None = None,
     course = Path(course)
     if students is None:
         students = sorted(p.parent.name for p in (course / "submitted").glob(f"*/{assignment}") if p.is_dir())
-    env = dict(os.environ, APR_BUDGET=budget)
-    return {s: nbgrader(course, "autograde", assignment, "--student", s, "--force", timeout=timeout, env=env)
-            for s in students}
+    status = {}
+    for s in students:
+        # student runs record nothing in the book's results: each gets a folder of its own
+        env = dict(os.environ, APR_BUDGET=budget, APR_RESULTS_DIR=str(course.resolve() / "grading_results" / s))
+        status[s] = nbgrader(course, "autograde", assignment, "--student", s, "--force", timeout=timeout, env=env)
+    return status
 
 
 def scores(course: Path, assignment: str) -> dict[str, dict]:
