@@ -13,22 +13,13 @@ from pathlib import Path
 import nbformat
 import pytest
 
+import _mini_book
 from apr_small import exercises
 from apr_small.student import book_chapters, grading
 
 ROOT = Path(__file__).resolve().parents[1]
 
-CHAPTER = '''---
-jupytext:
-  text_representation:
-    extension: .md
-    format_name: myst
-kernelspec:
-  display_name: Python 3
-  language: python
-  name: python3
----
-# Quaternions, briefly
+CHAPTER = '''# Quaternions, briefly
 
 ```{code-cell} ipython3
 import torch
@@ -78,14 +69,7 @@ WRONG = '''def quat_mul_mine(p, q):
 
 
 def make_book(tmp_path: Path) -> Path:
-    root = tmp_path / "repo"
-    (root / "chapters").mkdir(parents=True)
-    (root / "book").mkdir()
-    (root / "book" / "intro.md").write_text("# Intro\n")
-    (root / "_config.yml").write_text("title: T\n")
-    (root / "_toc.yml").write_text("format: jb-book\nroot: book/intro\nchapters:\n  - file: chapters/01_mini\n")
-    (root / "chapters" / "01_mini.md").write_text(CHAPTER)
-    return root
+    return _mini_book.make_book(tmp_path, CHAPTER, stem="01_mini")
 
 
 def cell(nb, grade_id):

@@ -44,7 +44,8 @@ class Server:
         self.proc = subprocess.Popen(
             [str(bin_dir / "jupyter"), "lab", "--no-browser", "--ip=127.0.0.1", f"--port={self.port}",
              "--port-retries=0", f"--IdentityProvider.token={TOKEN}", f"--ServerApp.root_dir={root}",
-             "--allow-root"],
+             "--allow-root", "--LabApp.extension_manager=readonly",  # no PyPI queries, no update checks
+             "--LabApp.check_for_updates_class=jupyterlab.NeverCheckForUpdate"],
             env=env, stdout=self.log, stderr=subprocess.STDOUT, start_new_session=True)
 
     def request(self, path: str, method: str = "GET", body=None, timeout: float = 60):

@@ -9,22 +9,13 @@ import nbformat
 import pytest
 import yaml
 
+import _mini_book
 from apr_small import exercises, student
 from apr_small.student.plain import References, plain_markdown
 
 ROOT = Path(__file__).resolve().parents[1]
 
-CHAPTER = '''---
-jupytext:
-  text_representation:
-    extension: .md
-    format_name: myst
-kernelspec:
-  display_name: Python 3
-  language: python
-  name: python3
----
-# A chapter
+CHAPTER = '''# A chapter
 
 See {doc}`../book/instructors` and {cite:t}`kendall2015posenet`.
 
@@ -110,19 +101,9 @@ BIB = "@article{kendall2015posenet, author = {Kendall, Alex and Grimes, Matthew 
 
 
 def make_book(tmp_path: Path) -> Path:
-    root = tmp_path / "repo"
-    (root / "chapters").mkdir(parents=True)
-    (root / "book").mkdir()
-    (root / "book" / "intro.md").write_text("# Intro\n\nTeachers: {doc}`instructors`.\n")
-    (root / "book" / "instructors.md").write_text("# For instructors\n")
-    (root / "book" / "refs.bib").write_text(BIB)
-    (root / "_config.yml").write_text("title: T\nexclude_patterns: [\"chapters/*.ipynb\"]\n"
-                                      "bibtex_bibfiles: [book/refs.bib]\n")
-    (root / "_toc.yml").write_text("format: jb-book\nroot: book/intro\nparts:\n  - caption: C\n    chapters:\n"
-                                   "      - file: chapters/01_x\n  - caption: I\n    chapters:\n"
-                                   "      - file: book/instructors\n")
-    (root / "chapters" / "01_x.md").write_text(CHAPTER)
-    return root
+    return _mini_book.make_book(
+        tmp_path, CHAPTER, config='title: T\nexclude_patterns: ["chapters/*.ipynb"]\nbibtex_bibfiles: [book/refs.bib]\n',
+        extra_pages={"instructors.md": "# For instructors\n", "refs.bib": BIB})
 
 
 def test_strip_solutions_leaves_stubs_and_checker_calls(tmp_path):

@@ -27,7 +27,6 @@ from dataclasses import dataclass, field
 from .chapter import DIRECTIVE, Chapter, directive_options
 
 _ROLE = re.compile(r"\{(?P<role>[\w:.-]+)\}`(?P<content>[^`]*)`")
-_CODE_SPAN = re.compile(r"(`+)(?:(?!\1).)+?\1", re.S)
 _FENCE = re.compile(r"^(?P<indent>[ \t]*)(?P<fence>`{3,}|~{3,}|:{3,})(?P<info>[^\n]*)$")
 _EXPLICIT = re.compile(r"^(?P<text>.*?)\s*<(?P<target>[^<>]+)>$", re.S)
 _ADMONITIONS = {"note", "tip", "hint", "important", "warning", "caution", "attention", "danger", "error",
@@ -86,8 +85,6 @@ class References:
         from myst_nb.core.variables import format_plain_text
 
         name, _, fmt = spec.rpartition(":") if ":" in spec else (spec, "", "")
-        if not name:
-            name, fmt = spec, ""
         if self.glue is None:
             return GLUE_PLACEHOLDER.format(name=name)
         if name not in self.glue:
@@ -136,17 +133,7 @@ def _roles(text: str, refs: References) -> str:
             return text or target.rsplit("/", 1)[-1]
         return text or content  # sub, sup, abbr, term, ...: their text
 
-    out, pos = [], 0
-    for m in _ROLE.finditer(text):
-        out.append(_unroled_code(text[pos:m.start()]))
-        out.append(role(m))
-        pos = m.end()
-    out.append(_unroled_code(text[pos:]))
-    return "".join(out)
-
-
-def _unroled_code(text: str) -> str:
-    return text
+    return _ROLE.sub(role, text)
 
 
 def _closing(lines: list[str], i: int, fence: str) -> int:
