@@ -370,26 +370,29 @@ def all_pairs_edges(T: int) -> torch.Tensor:
 def relative_poses(t, q, edges) -> tuple[torch.Tensor, torch.Tensor]:
     """Relative poses ``T_ij = inv(T_i) @ T_j`` on the edges: t (B, E, 3), q (B, E, 4), ``w >= 0``.
 
-    t: (B, T, 3) camera centres, q: (B, T, 4) camera-to-world quaternions, edges: (E, 2).
+    t: (B, T, 3) camera centres, q: (B, T, 4) camera-to-world quaternions, edges: (E, 2)
+    shared by the batch, or (B, E, 2) per sample (MV-GNN's pooled graphs).
     ``t_ij = R_i^T (t_j - t_i)`` is frame j's centre in camera i, ``q_ij = q_i^* q_j``.
     """
     t, q = torch.as_tensor(t), torch.as_tensor(q)
     edges = torch.as_tensor(edges, dtype=torch.long)
-    if edges.dim() != 2 or edges.shape[1] != 2:
-        raise ValueError(f"edges must have shape (E, 2), got {tuple(edges.shape)}")
     if t.dim() != 3 or q.dim() != 3:
         raise ValueError(f"t, q must have shapes (B, T, 3), (B, T, 4), got {tuple(t.shape)}, {tuple(q.shape)}")
-    i, j = edges[:, 0], edges[:, 1]
-    qi_conj = quat_conj(q[:, i])
-    t_ij = quat_rotate(qi_conj / q[:, i].norm(dim=-1, keepdim=True).clamp_min(1e-12), t[:, j] - t[:, i])
-    q_ij = quat_mul(qi_conj, q[:, j])
+    if edges.shape[-1:] != (2,) or edges.dim() not in (2, 3) or (edges.dim() == 3 and edges.shape[0] != t.shape[0]):
+        raise ValueError(f"edges must have shape (E, 2) or ({t.shape[0]}, E, 2), got {tuple(edges.shape)}")
+    b = torch.arange(t.shape[0], device=t.device)[:, None]  # (B, 1): broadcasts with (E,) and (B, E)
+    i, j = edges[..., 0], edges[..., 1]
+    qi_conj = quat_conj(q[b, i])
+    t_ij = quat_rotate(qi_conj / q[b, i].norm(dim=-1, keepdim=True).clamp_min(1e-12), t[b, j] - t[b, i])
+    q_ij = quat_mul(qi_conj, q[b, j])
     return t_ij, quat_normalize(q_ij)
 
 
 def graph_loss(pred: dict, target: dict, edges, abs_loss: Callable, rel_loss: Callable | None = None) -> torch.Tensor:
     """Graph loss of MV-GNN (Xue et al. 2020): ``1/|V| sum_i d(p_i) + 1/|E| sum_(i,j) d(w_ij)``.
 
-    pred, target: ``{"t": (B, N, 3), "q": (B, N, 4)}``; edges (E, 2) node pairs; ``abs_loss``
+    pred, target: ``{"t": (B, N, 3), "q": (B, N, 4)}``; edges (E, 2) node pairs, or (B, E, 2)
+    per sample (the edges MV-GNN keeps after its last pooling); ``abs_loss``
     and ``rel_loss`` (default: ``abs_loss``) are losses on pose dicts, e.g.
     :class:`HomoscedasticLoss` with ``rotation="l1_log"`` (the d of the paper). The relative
     poses ``w_ij`` are :func:`relative_poses` of the predicted and of the true poses.

@@ -232,6 +232,20 @@ def test_relative_poses_match_matrices():
     assert torch.allclose(G.quat_to_matrix(q_ij), T_ij[..., :3, :3], atol=1e-12)
 
 
+def test_relative_poses_per_sample_edges():
+    # (B, E, 2): each sample its own edges (MV-GNN's pooled graphs), same as one call per sample
+    g = torch.Generator().manual_seed(3)
+    t = torch.randn(2, 4, 3, generator=g, dtype=torch.float64)
+    q = G.random_quat(8, g, dtype=torch.float64).reshape(2, 4, 4)
+    edges = torch.tensor([[[0, 1], [2, 3]], [[1, 3], [0, 2]]])
+    t_ij, q_ij = L.relative_poses(t, q, edges)
+    for b in range(2):
+        tb, qb = L.relative_poses(t[b:b + 1], q[b:b + 1], edges[b])
+        assert torch.equal(t_ij[b:b + 1], tb) and torch.equal(q_ij[b:b + 1], qb)
+    with pytest.raises(ValueError, match=r"edges must have shape \(E, 2\) or \(2, E, 2\)"):
+        L.relative_poses(t, q, edges[:1])
+
+
 def test_sequence_loss():
     g = torch.Generator().manual_seed(1)
     t = torch.randn(2, 3, 3, generator=g)
