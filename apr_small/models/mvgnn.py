@@ -89,7 +89,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ..geometry import quat_exp
-from ..losses import HomoscedasticLoss, graph_loss
+from ..losses import SequenceLoss, graph_loss
 from . import register_model
 from .backbones import ResNet, resnet34, resnet_tiny
 
@@ -388,7 +388,7 @@ class MVGNN(nn.Module):
 # ----------------------------------------------------------------------------- loss
 
 
-class MVGNNLoss(nn.Module):
+class MVGNNLoss(SequenceLoss):
     """Graph loss of MV-GNN: ``1/|V| sum_i d(p_i, p_hat_i) + 1/|E| sum_(i,j) d(w_ij, w_hat_ij)``.
 
     :func:`apr_small.losses.graph_loss` on the edges the model kept after its last pooling
@@ -402,30 +402,22 @@ class MVGNNLoss(nn.Module):
     beta_0 = 0, gamma_0 = -3 (PoseNet17 / MapNet's initial values).
     ``graph=False`` is the review's "without graph loss" ablation: the node term only.
     pred, target: ``{"t": (B, N, 3), "q": (B, N, 4)}``; pred also carries ``edges``.
+    The weights are those of :class:`~apr_small.losses.SequenceLoss` (``abs_loss`` for the
+    nodes, ``rel_loss`` for the edges, ``s_t``, ``s_q``); its ``pairs`` is unused here.
     """
 
     def __init__(self, graph: bool = True, s_t: float = 0.0, s_q: float = -3.0, rotation: str = "l1_log",
                  shared: bool = True, reduction: str = "norm"):
-        super().__init__()
+        super().__init__(s_t, s_q, rotation, pairs="all", shared=shared, reduction=reduction)
         self.graph = graph
-        self.node_loss = HomoscedasticLoss(s_t, s_q, rotation, reduction)
-        self.edge_loss = self.node_loss if shared else HomoscedasticLoss(s_t, s_q, rotation, reduction)
-
-    @property
-    def s_t(self):
-        return self.node_loss.s_t
-
-    @property
-    def s_q(self):
-        return self.node_loss.s_q
 
     def forward(self, pred: dict, target: dict) -> torch.Tensor:
         node_pred = {"t": pred["t"], "q": pred["q"]}
         if not self.graph:
-            return self.node_loss(node_pred, target)
+            return self.abs_loss(node_pred, target)
         if "edges" not in pred:
             raise ValueError(f"graph loss needs pred['edges'] (B, E, 2) from MVGNN, got keys {sorted(pred)}")
-        return graph_loss(node_pred, target, pred["edges"], self.node_loss, self.edge_loss)
+        return graph_loss(node_pred, target, pred["edges"], self.abs_loss, self.rel_loss)
 
     def extra_repr(self) -> str:
         return f"graph={self.graph}"
