@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from _fake_data import PoseColourDataset, train_on_batch
 
 from apr_small.data import MultiViewDataset
-from apr_small.geometry import random_quat
+from apr_small.geometry import quat_canonical, quat_exp, quat_log, random_quat
 from apr_small.losses import HomoscedasticLoss, relative_poses
 from apr_small.models import build_model, count_parameters, list_models
 from apr_small.models.mvgnn import (PAPER, REVIEW_ABLATION, TINY, MessagePassing, MVGNNLoss, edge_pooling,
@@ -224,9 +224,12 @@ def test_graph_loss_uses_the_kept_edges():
     edges = out["edges"]
     assert edges.shape == (2, 3, 2)
     on, off = MVGNNLoss(), MVGNNLoss(graph=False)
-    d = HomoscedasticLoss(0.0, -3.0, rotation="l1_log", reduction="norm")
-    node = d({"t": out["t"], "q": out["q"]}, target)
+    # node term: per-image L1 norms on t and on the predicted log-quaternion, beta_0 = 0, gamma_0 = -3
+    l_t = (out["t"] - target["t"]).abs().sum(-1).mean()
+    l_q = (out["log_q"] - quat_log(quat_canonical(target["q"]))).abs().sum(-1).mean()
+    node = l_t + l_q * math.exp(3.0) - 3.0
     assert off(out, target).item() == pytest.approx(node.item(), rel=1e-6)
+    d = HomoscedasticLoss(0.0, -3.0, rotation="l1_log", reduction="norm")
     # the edge term, computed sample by sample from inv(T_i) T_j on that sample's edges
     rel_hat = [relative_poses(out["t"][b:b + 1], out["q"][b:b + 1], edges[b]) for b in range(2)]
     rel = [relative_poses(target["t"][b:b + 1], target["q"][b:b + 1], edges[b]) for b in range(2)]
@@ -236,6 +239,19 @@ def test_graph_loss_uses_the_kept_edges():
     assert len(list(on.parameters())) == 2 and len(list(MVGNNLoss(shared=False).parameters())) == 4
     with pytest.raises(ValueError, match="needs pred\\['edges'\\]"):
         on({"t": out["t"], "q": out["q"]}, target)
+
+
+def test_node_loss_on_the_predicted_log_quaternion():
+    """Beyond ||u|| = pi/2 the exp map wraps: the loss on u itself differs from the loss on log(exp(u))."""
+    target = _target(1, 2)
+    u0 = quat_log(quat_canonical(target["q"]))
+    shift = math.pi * u0 / u0.norm(dim=-1, keepdim=True)
+    u = u0 + shift  # exp(u) = -exp(u0): the same rotations, another branch of the log
+    pred = {"t": target["t"], "q": quat_exp(u), "log_q": u}
+    loss = MVGNNLoss(graph=False, s_q=0.0)
+    assert torch.allclose(pred["q"], quat_canonical(target["q"]), atol=1e-5)
+    assert loss(pred, target).item() == pytest.approx(shift.abs().sum(-1).mean().item(), rel=1e-5)
+    assert loss({"t": pred["t"], "q": pred["q"]}, target).item() == pytest.approx(0.0, abs=1e-5)
 
 
 @pytest.mark.parametrize("graph", [True, False])

@@ -88,7 +88,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ..geometry import quat_exp
+from ..geometry import quat_canonical, quat_exp, quat_log
 from ..losses import SequenceLoss, graph_loss
 from . import register_model
 from .backbones import ResNet, resnet34, resnet_tiny
@@ -411,13 +411,35 @@ class MVGNNLoss(SequenceLoss):
         super().__init__(s_t, s_q, rotation, pairs="all", shared=shared, reduction=reduction)
         self.graph = graph
 
+    def node_loss(self, pred: dict, target: dict) -> torch.Tensor:
+        """The node term ``1/|V| sum_i d(p_i, p_hat_i)`` (scalar).
+
+        With ``rotation="l1_log"`` and a prediction that carries ``log_q`` (B, N, 3), the L1
+        is taken on the *predicted* log-quaternion against ``log q`` of the target
+        (MapNet's way). Our choice, for a reason measured on the office scene: through
+        ``log(exp(u))`` the loss is periodic in ``u`` (the exp map wraps every pi/2 of
+        ``||u||`` and ``w >= 0`` flips it), nothing holds ``||u||`` near the range of the
+        labels, and ``||u||`` drifted to ~9 in 80 steps while the rotation error did not
+        fall; on ``u`` itself the L1 pulls it back. Otherwise: ``abs_loss`` on ``t``, ``q``.
+        """
+        if "log_q" not in pred or self.abs_loss.rotation != "l1_log":
+            return self.abs_loss({"t": pred["t"], "q": pred["q"]}, target)
+        t_hat, u_hat = pred["t"], pred["log_q"]
+        t, u = torch.as_tensor(target["t"]).to(t_hat), quat_log(quat_canonical(torch.as_tensor(target["q"]).to(t_hat)))
+        if t_hat.shape != t.shape or u_hat.shape != u.shape:
+            raise ValueError(f"pred and target shapes differ: t {tuple(t_hat.shape)} vs {tuple(t.shape)}, "
+                             f"log_q {tuple(u_hat.shape)} vs {tuple(u.shape)}")
+        norm = self.abs_loss.reduction == "norm"  # the same L1 reductions as HomoscedasticLoss
+        l_t, l_q = ((d.abs().sum(-1) if norm else d.abs()).mean() for d in (t_hat - t, u_hat - u))
+        return self.abs_loss.combine(l_t, l_q)
+
     def forward(self, pred: dict, target: dict) -> torch.Tensor:
-        node_pred = {"t": pred["t"], "q": pred["q"]}
         if not self.graph:
-            return self.abs_loss(node_pred, target)
+            return self.node_loss(pred, target)
         if "edges" not in pred:
             raise ValueError(f"graph loss needs pred['edges'] (B, E, 2) from MVGNN, got keys {sorted(pred)}")
-        return graph_loss(node_pred, target, pred["edges"], self.abs_loss, self.rel_loss)
+        # graph_loss hands its node loss only t and q; ours also reads pred["log_q"]
+        return graph_loss(pred, target, pred["edges"], lambda _p, _t: self.node_loss(pred, target), self.rel_loss)
 
     def extra_repr(self) -> str:
         return f"graph={self.graph}"
