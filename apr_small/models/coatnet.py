@@ -36,8 +36,9 @@ At 64 px the paper's strides leave S4 only 2 x 2 = 4 tokens; the tiny model's st
 Choices the papers leave open (our choice; each is a field of :class:`CoAtNetCfg` or a
 constructor argument):
 
-* MBConv: the expansion is of the block's *output* width (``mid = 4 D_out``, as the official
-  MaxViT/CoAtNet code and timm's paper-like ``coatnet_0``); the stride-2 of a first block is in
+* MBConv: the expansion is of the block's *output* width (``mid = 4 D_out``, as timm's
+  paper-like ``coatnet_0``, which its notes say follows google-research/maxvit; EfficientNet and
+  the CoHatNet authors' code expand the input width); the stride-2 of a first block is in
   the first 1x1 convolution (CoAtNet's Eq. 5; timm prefers the depthwise one,
   ``stride_at="dw"``); the SE bottleneck is ``0.25 D_out`` wide, :class:`~apr_small.models.blocks.SqueezeExcitation`
   (Hu et al., ReLU inside, biases); Eq. (3)'s outer batch norm after the projection is kept;
