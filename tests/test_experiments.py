@@ -28,3 +28,24 @@ def test_train_and_evaluate_records_and_reuses(tmp_path, monkeypatch):
 def test_code_version_is_stable():
     assert experiments.code_version() == experiments.code_version()
     assert len(experiments.code_version()) == 12
+
+
+def test_test_split_does_not_depend_on_the_training_size():
+    from apr_small.experiments import scene_data
+
+    tr_a, te_a = scene_data("heads", image_size=16)
+    tr_b, te_b = scene_data("heads", image_size=16, n_seq=1)
+    assert len(tr_b) < len(tr_a)
+    assert torch.equal(te_a.T_wc, te_b.T_wc) and torch.equal(te_a.images, te_b.images)
+
+
+def test_steps_are_whole_epochs_and_named_seeds():
+    from apr_small.experiments import seed_name, steps_to_epochs
+
+    assert steps_to_epochs(1200, 4800, 32) == 8          # 150 steps per epoch
+    assert steps_to_epochs(1000, 4800, 32) == 7          # rounded up: at least 1000 steps
+    assert steps_to_epochs(5, 20, 32) == 5               # a set smaller than a batch: one step per epoch
+    assert seed_name("posenet_office", 0) == "posenet_office"
+    assert seed_name("posenet_office", 2) == "posenet_office_seed2"
+    with pytest.raises(ValueError, match="steps"):
+        steps_to_epochs(0, 100, 32)
