@@ -146,7 +146,7 @@ def train_and_evaluate(
     training time of the run that produced the weights; ``from_cache`` says whether this
     call loaded them from the checkpoint of an identical finished run instead of training.
     """
-    from .evaluate import evaluate, record_run
+    from .evaluate import evaluate
     from .losses import HomoscedasticLoss
     from .train import fit
 
@@ -174,13 +174,37 @@ def train_and_evaluate(
     trained = history.time_s[-1] if history.time_s else seconds
     from_cache = seconds < 0.5 * trained
     if record:
-        extra = {"chapter": _CHAPTER["name"], "from_cache": from_cache, "train_s": trained}
-        record_run(run_name, metrics, dict({k: v for k, v in config.items() if k not in ("train", "test")}, **extra),
-                   history=history)
+        _record(run_name, key, metrics, {k: v for k, v in config.items() if k not in ("train", "test")}, history,
+                from_cache, trained)
     return RunResult(run_name, model, history, metrics, trained, from_cache, ckpt)
 
 
 _CHAPTER = {"name": None}
+
+
+def _record(run_name: str, key: str, metrics: dict, config: dict, history, from_cache: bool, trained: float) -> None:
+    """Record a run; a run served from the cache keeps the record of the chapter that trained it.
+
+    The record names the chapter that trained the run (``chapter``, ``train_s``); a later
+    chapter that reuses the identical run (same ``key``) is appended to ``reused_by``.
+    """
+    from .evaluate import record_run
+    from .results import load_result, save_result
+
+    chapter = _CHAPTER["name"]
+    if from_cache:
+        try:
+            old = load_result(run_name)
+        except (FileNotFoundError, ValueError):
+            old = None
+        if old is not None and old.get("config", {}).get("key") == key:
+            reused = list(old["config"].get("reused_by") or [])
+            if chapter not in reused:
+                reused.append(chapter)
+            save_result(run_name, old["metrics"], dict(old["config"], reused_by=reused))
+            return
+    extra = {"key": key, "chapter": chapter, "from_cache": from_cache, "train_s": trained, "reused_by": []}
+    record_run(run_name, metrics, dict(config, **extra), history=history)
 
 
 def set_chapter(name: str | None) -> None:

@@ -41,14 +41,20 @@ def collect_runs() -> dict:
         cfg = rec.get("config", {})
         if rec.get("budget") != name_of_budget or cfg.get("code") != current or "steps" not in cfg:
             continue
-        row = out.setdefault(cfg.get("chapter") or "(no chapter named)",
-                             {"trained": 0, "cached": 0, "steps": 0, "seconds": 0.0, "runs": []})
-        cached = bool(cfg.get("from_cache"))
-        row["cached" if cached else "trained"] += 1
+        def row(chapter):
+            return out.setdefault(chapter or "(no chapter named)",
+                                  {"trained": 0, "cached": 0, "steps": 0, "seconds": 0.0, "runs": []})
+
+        first = row(cfg.get("chapter"))
+        cached = bool(cfg.get("from_cache"))  # a run trained by an earlier build of the same code
+        first["cached" if cached else "trained"] += 1
         if not cached:
-            row["steps"] += int(cfg["steps"])
-            row["seconds"] += float(cfg.get("train_s") or 0.0)
-        row["runs"].append(name)
+            first["steps"] += int(cfg["steps"])
+            first["seconds"] += float(cfg.get("train_s") or 0.0)
+        first["runs"].append(name)
+        for chapter in cfg.get("reused_by") or []:  # later chapters that reused the same run
+            row(chapter)["cached"] += 1
+            row(chapter)["runs"].append(name + " (reused)")
     return out
 
 

@@ -25,6 +25,28 @@ def test_train_and_evaluate_records_and_reuses(tmp_path, monkeypatch):
     assert c.checkpoint_dir != a.checkpoint_dir
 
 
+def test_a_reused_run_keeps_the_record_of_the_chapter_that_trained_it(tmp_path, monkeypatch):
+    from apr_small.sphinx_runs import collect_runs
+
+    monkeypatch.setenv("APR_SMALL_HOME", str(tmp_path / "home"))
+    monkeypatch.setenv("APR_RESULTS_DIR", str(tmp_path / "results"))
+    train, test = PoseColourDataset(40, 32, seed=0), PoseColourDataset(16, 32, seed=1)
+    build = lambda: build_model("posenet", "tiny")  # noqa: E731
+    try:
+        experiments.set_chapter("06_first")
+        a = experiments.train_and_evaluate("exp_reuse", build, train, test, steps=4, batch_size=16)
+        experiments.set_chapter("08_later")
+        b = experiments.train_and_evaluate("exp_reuse", build, train, test, steps=4, batch_size=16)
+    finally:
+        experiments.set_chapter(None)
+    assert not a.from_cache and b.from_cache
+    cfg = results.load_result("exp_reuse")["config"]
+    assert cfg["chapter"] == "06_first" and cfg["reused_by"] == ["08_later"] and cfg["steps"] == 4
+    runs = collect_runs()
+    assert runs["06_first"]["trained"] == 1 and runs["06_first"]["steps"] == 4
+    assert runs["08_later"] == {"trained": 0, "cached": 1, "steps": 0, "seconds": 0.0, "runs": ["exp_reuse (reused)"]}
+
+
 def test_code_version_is_stable():
     assert experiments.code_version() == experiments.code_version()
     assert len(experiments.code_version()) == 12

@@ -35,7 +35,7 @@ Choices the paper leaves open (our choice, shared by both versions):
 * The MBConv is the network's :class:`~apr_small.models.coatnet.MBConv` (expansion of the output
   width, SE 0.25 of it); the FFN, where used, is ``D_out -> 4 D_out -> D_out``.
 
-Parameter counts (asserted in ``tests/test_coatnet.py``; block-by-block in ``notes/coatnet.md``):
+Parameter counts (asserted in ``tests/test_coatnet.py``; block-by-block in ``book/notes/coatnet.md``):
 at 256 px CoHatNet-0 has 23,063,143 parameters with ``hybrid="paper"`` and 40,857,375 with
 ``hybrid="code"``; the authors' code counts 34,337,023 (its MBConvs and FFNs expand the
 *input* width of a stage's first block and its SE has no biases: 6,520,352 fewer).
