@@ -224,8 +224,8 @@ def steps_to_epochs(steps: int, n_train: int, batch_size: int) -> int:
 
 
 def standard_steps() -> int:
-    """Optimisation steps of a standard run: smoke 6, book 1,200, full 6,000 (batch 32)."""
-    return by_budget(smoke=6, book=1200, full=6000)
+    """Optimisation steps of a standard run: smoke 6, book 1,000, full 6,000 (batch 32)."""
+    return by_budget(smoke=6, book=1000, full=6000)
 
 
 # The protocol every architecture chapter shares: change it here, and every chapter's
