@@ -148,9 +148,9 @@ def train_and_evaluate(
     """
     from .evaluate import evaluate
     from .losses import HomoscedasticLoss
-    from .train import fit
+    from .train import default_batch_size, fit
 
-    batch = fit_kwargs.get("batch_size") or STANDARD_FIT["batch_size"]
+    batch = fit_kwargs.get("batch_size") or default_batch_size()  # the batch fit will use
     if epochs is None:
         epochs = steps_to_epochs(standard_steps() if steps is None else steps, len(train_set), batch)
     n_steps = epochs * _steps_per_epoch(len(train_set), batch)

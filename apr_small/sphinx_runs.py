@@ -32,6 +32,11 @@ def collect_runs() -> dict:
     from .experiments import code_version
 
     out: dict = {}
+
+    def row(chapter):
+        return out.setdefault(chapter or "(no chapter named)",
+                              {"trained": 0, "cached": 0, "steps": 0, "seconds": 0.0, "runs": []})
+
     current, name_of_budget = code_version(), budget()
     for name in results.list_results():
         try:
@@ -41,10 +46,6 @@ def collect_runs() -> dict:
         cfg = rec.get("config", {})
         if rec.get("budget") != name_of_budget or cfg.get("code") != current or "steps" not in cfg:
             continue
-        def row(chapter):
-            return out.setdefault(chapter or "(no chapter named)",
-                                  {"trained": 0, "cached": 0, "steps": 0, "seconds": 0.0, "runs": []})
-
         first = row(cfg.get("chapter"))
         cached = bool(cfg.get("from_cache"))  # a run trained by an earlier build of the same code
         first["cached" if cached else "trained"] += 1

@@ -52,7 +52,7 @@ from .config import by_budget
 from .results import atomic_write
 from .runspec import describe, spec_diff, spec_digest
 
-__all__ = ["History", "fit", "param_groups", "save_checkpoint", "load_checkpoint", "CHECKPOINT_NAME",
+__all__ = ["History", "fit", "default_batch_size", "param_groups", "save_checkpoint", "load_checkpoint", "CHECKPOINT_NAME",
            "CheckpointError", "TrainingDiverged"]
 
 CHECKPOINT_NAME = "last.pt"
@@ -339,6 +339,11 @@ def _loss_scalars(loss_fn) -> tuple[float | None, float | None]:
 # ----------------------------------------------------------------------------- fit
 
 
+def default_batch_size() -> int:
+    """The batch size :func:`fit` uses when none is given: smoke 32, book 32, full 64."""
+    return by_budget(smoke=32, book=32, full=64)
+
+
 def fit(
     model: nn.Module,
     train_set: Dataset,
@@ -409,7 +414,7 @@ def fit(
 
     if epochs is None:
         epochs = 10_000 if time_budget_s is not None else by_budget(smoke=2, book=30, full=100)
-    batch_size = batch_size or by_budget(smoke=32, book=32, full=64)
+    batch_size = batch_size or default_batch_size()
     if epochs < 1 or batch_size < 1:
         raise ValueError(f"epochs and batch_size must be >= 1, got {epochs}, {batch_size}")
     if schedule not in ("cosine", "step", None):

@@ -10,6 +10,19 @@ import torch
 from ..camera import crop_intrinsics, scale_intrinsics
 
 
+def jitter_colour(images: torch.Tensor, brightness, contrast, saturation) -> torch.Tensor:
+    """Saturation (blend with the grey image), contrast (about the image mean), then brightness.
+
+    images (..., 3, H, W); the factors are scalars or broadcast against ``(..., 1, 1, 1)``.
+    Returns the jittered images clamped to [0, 1].
+    """
+    grey = (0.299 * images[..., 0, :, :] + 0.587 * images[..., 1, :, :] + 0.114 * images[..., 2, :, :])[..., None, :, :]
+    x = grey + saturation * (images - grey)
+    mean = x.mean(dim=(-3, -2, -1), keepdim=True)
+    x = (x - mean) * contrast + mean
+    return (x * brightness).clamp(0, 1)
+
+
 class Augment:
     """Seeded train-time augmentation of an item: colour jitter and a small random crop (K updated).
 
@@ -49,10 +62,7 @@ class Augment:
         b = 1 + self.brightness * (2 * u[0] - 1)
         c = 1 + self.contrast * (2 * u[1] - 1)
         s = 1 + self.saturation * (2 * u[2] - 1)
-        grey = (0.299 * img[0] + 0.587 * img[1] + 0.114 * img[2])[None]
-        img = grey + s * (img - grey)
-        img = (img - img.mean()) * c + img.mean()
-        out["image"] = (img * b).clamp(0, 1).float()
+        out["image"] = jitter_colour(img, b, c, s).float()
         return out
 
 
@@ -87,12 +97,7 @@ class ColourJitter:
         b = 1 + self.brightness * (2 * u[0] - 1)
         c = 1 + self.contrast * (2 * u[1] - 1)
         s = 1 + self.saturation * (2 * u[2] - 1)
-        w = torch.tensor([0.299, 0.587, 0.114], dtype=images.dtype, device=images.device).view(3, 1, 1)
-        grey = (images * w).sum(-3, keepdim=True)
-        x = grey + s * (images - grey)
-        mean = x.mean(dim=(-3, -2, -1), keepdim=True)
-        x = (x - mean) * c + mean
-        return (x * b).clamp(0, 1)
+        return jitter_colour(images, b, c, s)
 
     def __repr__(self) -> str:
         return f"ColourJitter({self.brightness}, {self.contrast}, {self.saturation})"
