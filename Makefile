@@ -17,8 +17,13 @@ $(STAMP): pyproject.toml constraints.txt
 
 ## Execute every chapter (APR_BUDGET=book unless set) and build the HTML into _build/html;
 ## then fail if a page shows TeX outside the maths (the -W build does not see it).
+## Chapters execute two at a time (run_chapter --jobs 2) into an emptied jupyter-cache, which the
+## build then renders (execute_notebooks: cache in _config.yml).
+JOBS ?= 2
 book: $(STAMP)
-	APR_BUDGET=$${APR_BUDGET:-book} $(BIN)/jupyter-book build . -W -n --keep-going
+	rm -rf _build/.jupyter_cache
+	APR_BUDGET=$${APR_BUDGET:-book} $(BIN)/python -m apr_small.run_chapter --all --jobs $(JOBS) --jupyter-cache _build/.jupyter_cache
+	APR_BUDGET=$${APR_BUDGET:-book} $(BIN)/jupyter-book build . --all -W -n --keep-going
 	$(BIN)/python -m apr_small.html_check _build/html
 
 ## Unit tests + every chapter executed in smoke mode.

@@ -7,8 +7,12 @@ only_build_toc_files: true
 exclude_patterns: [_build, .venv, "**.ipynb_checkpoints", ".*", "**/.*", README.md, tests, apr_small, "chapters/*.ipynb"]
 
 execute:
-  # Always execute: outputs can never be stale after apr_small changes.
-  execute_notebooks: force
+  # `make book` first executes every chapter, two at a time, into this jupyter-cache
+  # (`python -m apr_small.run_chapter --all --jobs 2 --jupyter-cache _build/.jupyter_cache`),
+  # after emptying it: outputs can never be stale after apr_small changes. The build then
+  # renders the cached outputs; a chapter missing from the cache is executed here.
+  execute_notebooks: cache
+  cache: _build/.jupyter_cache
   # A cell that runs longer than this is an error (raise_on_error), never a silent skip.
   timeout: 900
   allow_errors: false

@@ -30,6 +30,7 @@ from typing import Any, Callable
 import torch.nn as nn
 
 from .config import by_budget, home_dir, seed_everything
+from .results import file_lock
 from .runspec import describe as _describe  # one description of a run, shared with train.fit
 
 __all__ = ["code_version", "scene_data", "novel_data", "condition_data", "default_image_size", "train_and_evaluate", "RunResult",
@@ -186,17 +187,21 @@ def train_and_evaluate(
         config["evaluate"] = _describe(evaluate_fn)
     key = hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()[:12]
     ckpt = home_dir() / "runs" / f"{run_name}-{key}"
-    start = time.perf_counter()
-    history = fit(model, train_set, loss=loss_fn, epochs=epochs, seed=seed, checkpoint_dir=ckpt,
-                  progress=progress, **fit_kwargs)
-    seconds = time.perf_counter() - start
-    input_fn = fit_kwargs.get("input_fn")
-    metrics = evaluate(model, test_set, input_fn=input_fn) if evaluate_fn is None else evaluate_fn(model, test_set)
-    trained = history.time_s[-1] if history.time_s else seconds
-    from_cache = getattr(history, "resumed_at", 0) >= epochs  # a finished checkpoint: nothing trained now
-    if record:
-        _record(run_name, key, metrics, {k: v for k, v in config.items() if k not in ("train", "test")}, history,
-                from_cache, trained)
+    # Chapters executed in parallel share runs (chapter 6's PoseNet baselines): the second asker
+    # waits here, then resumes the first one's finished checkpoint instead of training it again.
+    with file_lock(home_dir() / "runs" / f".{run_name}.lock"):
+        start = time.perf_counter()
+        history = fit(model, train_set, loss=loss_fn, epochs=epochs, seed=seed, checkpoint_dir=ckpt,
+                      progress=progress, **fit_kwargs)
+        seconds = time.perf_counter() - start
+        input_fn = fit_kwargs.get("input_fn")
+        metrics = (evaluate(model, test_set, input_fn=input_fn) if evaluate_fn is None
+                   else evaluate_fn(model, test_set))
+        trained = history.time_s[-1] if history.time_s else seconds
+        from_cache = getattr(history, "resumed_at", 0) >= epochs  # a finished checkpoint: nothing trained now
+        if record:
+            _record(run_name, key, metrics, {k: v for k, v in config.items() if k not in ("train", "test")},
+                    history, from_cache, trained)
     return RunResult(run_name, model, history, metrics, trained, from_cache, ckpt)
 
 

@@ -20,8 +20,9 @@ import re
 import socket
 import tempfile
 import time
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, BinaryIO, Callable
+from typing import Any, BinaryIO, Callable, Iterator
 
 from .config import budget, results_dir
 
@@ -132,6 +133,32 @@ def atomic_write(path: Path, write: Callable[[BinaryIO], Any]) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+@contextmanager
+def file_lock(path: Path) -> Iterator[Path]:
+    """Hold an exclusive lock on ``path`` (created if missing) while the block runs.
+
+    Chapters executed in parallel (``python -m apr_small.run_chapter --jobs 2``) may ask for
+    the same scene or the same training run at once; the lock makes the second one wait and
+    then find the first one's result in the cache instead of rendering or training it again.
+    The lock is ``fcntl.flock``: the operating system releases it when the holder exits,
+    even if it is killed, so a crash never leaves a stale lock. Where ``fcntl`` does not
+    exist (Windows) the block runs unlocked; run chapters one at a time there.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - Windows
+        yield path
+        return
+    with open(path, "a") as f:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+        try:
+            yield path
+        finally:
+            fcntl.flock(f.fileno(), fcntl.LOCK_UN)
 
 
 def atomic_write_text(path: Path, text: str) -> None:

@@ -1,9 +1,24 @@
 """Execute chapters as notebooks outside the book build and report how long each took.
 
     python -m apr_small.run_chapter chapters/01_rotations.md [more.md ...] [--budget smoke|book|full]
+    python -m apr_small.run_chapter --all --jobs 2 --jupyter-cache _build/.jupyter_cache
 
-Each chapter is read with jupytext, executed with nbclient in its own folder, and
-the executed notebook is written to ``_build/executed/<name>.ipynb``.
+Each chapter is read, executed with nbclient in its own folder, and the executed notebook
+is written to ``_build/executed/<name>.ipynb``.
+
+``--jobs 2`` executes two chapters at a time, each kernel with one thread
+(``OMP_NUM_THREADS=1``). Our tiny models gain little from a second thread (PoseNet tiny:
+a batch-32 step takes 30 ms on two threads and 35 ms on one, measured on the 2-core build
+machine), so two chapters side by side get through about 1.3-1.7 times as much work in the
+same time. Chapters that share a scene or a training run wait for each other through the
+caches' file locks (:func:`apr_small.results.file_lock`). The chapters of the
+``Benchmarks`` part read every other chapter's runs and time the models, so they run last,
+alone, with the default number of threads.
+
+``--jupyter-cache DIR`` stores each executed notebook in the jupyter-cache that the book
+build reads (``execute_notebooks: cache`` in ``_config.yml``), keyed as MyST-NB keys it, so
+``jupyter-book build`` renders these outputs instead of executing the chapters again.
+``make book`` empties that cache first: every build executes every chapter.
 """
 
 from __future__ import annotations
@@ -42,8 +57,49 @@ def toc_chapters(root: Path) -> list[Path]:
     return [Path(root) / f"{f}.md" for f in toc_files(root) if f.startswith("chapters/")]
 
 
-def execute(path: Path, out_dir: Path, timeout: int = 900) -> float:
-    """Execute one MyST notebook; return the wall time in seconds (raises on any cell error)."""
+#: toc parts whose chapters read the other chapters' runs: with ``--jobs`` they run last, alone
+RUN_LAST_PARTS = ("Benchmarks",)
+
+
+def toc_parts(root: Path) -> dict[str, str]:
+    """``{file: caption of its part}`` for every file of ``root/_toc.yml`` listed under a part."""
+    import yaml
+
+    toc = yaml.safe_load((Path(root) / "_toc.yml").read_text())
+    return {c["file"]: part.get("caption", "") for part in toc.get("parts", [])
+            for c in part.get("chapters", []) if "file" in c}
+
+
+def read_chapter(path: Path):
+    """The chapter as MyST-NB reads it for the book (so that the jupyter-cache key matches)."""
+    import yaml
+    from myst_nb.core.read import read_myst_markdown_notebook
+    from myst_parser.config.main import MdParserConfig
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no chapter at {path}")
+    extensions = set()
+    config_file = _book_root(path) / "_config.yml"
+    if config_file.exists():
+        config = yaml.safe_load(config_file.read_text()) or {}
+        extensions = set((config.get("parse") or {}).get("myst_enable_extensions") or [])
+    return read_myst_markdown_notebook(path.read_text(), config=MdParserConfig(enable_extensions=extensions),
+                                       add_source_map=True, path=path)
+
+
+def _book_root(path: Path) -> Path:
+    for folder in Path(path).resolve().parents:
+        if (folder / "_toc.yml").exists():
+            return folder
+    return Path(path).resolve().parent
+
+
+def execute(path: Path, out_dir: Path, timeout: int = 900, nb=None) -> float:
+    """Execute one MyST notebook; return the wall time in seconds (raises on any cell error).
+
+    ``nb``: the notebook already read (:func:`read_chapter`); executed in place.
+    """
     import jupytext
     import nbformat
     from nbclient import NotebookClient
@@ -51,9 +107,11 @@ def execute(path: Path, out_dir: Path, timeout: int = 900) -> float:
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no chapter at {path}")
-    nb = jupytext.read(path)
+    if nb is None:
+        nb = jupytext.read(path)
     start = time.perf_counter()
-    NotebookClient(nb, timeout=timeout, kernel_name="python3",
+    # record_timing=False: no timing metadata in the cells, which the jupyter-cache key includes
+    NotebookClient(nb, timeout=timeout, kernel_name="python3", record_timing=False,
                    resources={"metadata": {"path": str(path.parent.resolve())}}).execute()
     seconds = time.perf_counter() - start
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -61,9 +119,82 @@ def execute(path: Path, out_dir: Path, timeout: int = 900) -> float:
     return seconds
 
 
+def _execute_job(path: str, out_dir: str, budget_name: str, threads: int | None, for_cache: bool):
+    """Worker of ``--jobs``: execute one chapter; return (path, seconds, notebook JSON or None, error)."""
+    import traceback
+
+    import nbformat
+
+    os.environ["APR_BUDGET"] = budget_name
+    if threads is not None:  # the kernel inherits this environment
+        os.environ["OMP_NUM_THREADS"] = str(threads)
+    else:
+        os.environ.pop("OMP_NUM_THREADS", None)
+    try:
+        nb = read_chapter(Path(path)) if for_cache else None
+        if nb is None:
+            import jupytext
+            nb = jupytext.read(path)
+        seconds = execute(Path(path), Path(out_dir), nb=nb)
+        return path, seconds, nbformat.writes(nb) if for_cache else None, None
+    except Exception:  # reported by the parent, which fails the whole run
+        return path, 0.0, None, traceback.format_exc()
+
+
+def run_parallel(chapters: list[Path], out_dir: Path, budget_name: str, jobs: int,
+                 cache_dir: Path | None = None, last: set[Path] | None = None) -> dict[Path, float]:
+    """Execute ``chapters`` ``jobs`` at a time (one thread each); those in ``last`` afterwards, alone.
+
+    With ``cache_dir``, each executed notebook is stored in that jupyter-cache, keyed as MyST-NB
+    keys it. Raises ``RuntimeError`` naming every chapter that failed, after all have run.
+    """
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    last = set(last or ())
+    first = [c for c in chapters if c not in last]
+    final = [c for c in chapters if c in last]
+    cache = None
+    if cache_dir is not None:
+        from jupyter_cache import get_cache
+        cache = get_cache(str(cache_dir))
+    seconds: dict[Path, float] = {}
+    failed: list[str] = []
+
+    def collect(path, secs, nb_json, error):
+        if error is not None:
+            failed.append(f"{path}:\n{error}")
+            print(f"{path}: FAILED", flush=True)
+            return
+        seconds[Path(path)] = secs
+        if cache is not None:
+            import nbformat
+            from jupyter_cache.base import CacheBundleIn
+            cache.cache_notebook_bundle(CacheBundleIn(nbformat.reads(nb_json, as_version=4), str(Path(path).resolve()),
+                                                      data={"execution_seconds": secs}),
+                                        check_validity=False, overwrite=True)
+        print(f"{path}: {secs:.1f} s (APR_BUDGET={budget_name}{', 1 thread' if jobs > 1 and Path(path) not in last else ''})",
+              flush=True)
+
+    for group, workers, threads in ((first, jobs, 1 if jobs > 1 else None), (final, 1, None)):
+        if not group:
+            continue
+        with ProcessPoolExecutor(max_workers=min(workers, len(group))) as pool:
+            futures = [pool.submit(_execute_job, str(c), str(out_dir), budget_name, threads, cache is not None)
+                       for c in group]
+            for future in as_completed(futures):
+                collect(*future.result())
+    if failed:
+        raise RuntimeError(f"{len(failed)} chapter(s) failed:\n\n" + "\n\n".join(failed))
+    return seconds
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("chapters", nargs="+", type=Path)
+    parser.add_argument("chapters", nargs="*", type=Path)
+    parser.add_argument("--all", action="store_true", help="every chapter of _toc.yml, in book order")
+    parser.add_argument("--jobs", type=int, default=1, help="chapters executed at once (default 1)")
+    parser.add_argument("--jupyter-cache", type=Path, default=None,
+                        help="store the executed notebooks in this jupyter-cache (the book build reads it)")
     parser.add_argument("--budget", choices=BUDGETS, default=None,
                         help="default: $APR_BUDGET, or book when it is unset or empty")
     parser.add_argument("--out", type=Path, default=Path("_build/executed"))
@@ -73,13 +204,32 @@ def main(argv: list[str] | None = None) -> int:
             args.budget = budget()
         except ValueError as err:
             parser.error(str(err))
+    if args.jobs < 1:
+        parser.error(f"--jobs must be at least 1, got {args.jobs}")
+    chapters = list(args.chapters)
+    if args.all:
+        chapters += [c for c in toc_chapters(Path(".")) if c not in chapters]
+    if not chapters:
+        parser.error("name the chapters to execute, or --all")
     os.environ["APR_BUDGET"] = args.budget
-    total = 0.0
-    for chapter in args.chapters:
-        seconds = execute(chapter, args.out)
-        total += seconds
-        print(f"{chapter}: {seconds:.1f} s (APR_BUDGET={args.budget})", flush=True)
-    print(f"total: {total:.1f} s")
+    if args.jobs == 1 and args.jupyter_cache is None:
+        total = 0.0
+        for chapter in chapters:
+            seconds = execute(chapter, args.out)
+            total += seconds
+            print(f"{chapter}: {seconds:.1f} s (APR_BUDGET={args.budget})", flush=True)
+        print(f"total: {total:.1f} s")
+        return 0
+    parts = toc_parts(Path("."))
+    last = {c for c in chapters if parts.get(c.with_suffix("").as_posix()) in RUN_LAST_PARTS}
+    start = time.perf_counter()
+    try:
+        seconds = run_parallel(chapters, args.out, args.budget, args.jobs, args.jupyter_cache, last)
+    except RuntimeError as err:
+        print(err, file=sys.stderr)
+        return 1
+    print(f"total: {sum(seconds.values()):.1f} s of execution in {time.perf_counter() - start:.1f} s "
+          f"({args.jobs} at a time)")
     return 0
 
 

@@ -15,7 +15,7 @@ from ..camera import intrinsics
 from ..config import home_dir
 from ..geometry import matrix_to_quat, quat_normalize
 from ..render import RENDERER_VERSION
-from ..results import atomic_write, atomic_write_text
+from ..results import atomic_write, atomic_write_text, file_lock
 from ..scenes import get_scene
 from .formats import _hw
 
@@ -171,6 +171,10 @@ class SyntheticScene(torch.utils.data.Dataset):
         if not cache:
             return self._render()
         npz, manifest = self.cache_paths()
+        with file_lock(npz.with_name(f".{npz.stem}.lock")):  # a parallel chapter may render it now
+            return self._load_or_render_locked(npz, manifest)
+
+    def _load_or_render_locked(self, npz: Path, manifest: Path) -> dict:
         if npz.exists() or manifest.exists():
             problem = None
             try:
