@@ -135,3 +135,105 @@ def seed_table(rows: Mapping[str, Mapping], columns: Iterable[str] = ("median_t_
                                           if c.startswith(("median", "mean"))) else "**no**")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- the benchmark chapter
+
+
+def versus(agg: Mapping, reference: Mapping, key: str = "median_t_m", n_sd: float = 2.0,
+           yardstick_sd: float | None = None) -> str:
+    """One computed cell of a comparison column: ``"lower"``, ``"higher"`` or ``"within 2 sd"``.
+
+    ``agg`` against ``reference`` on ``key`` by the course's rule (:func:`differs`);
+    ``"–"`` for the reference itself or a missing value, ``"no spread"`` when neither row
+    has a seed spread and no ``yardstick_sd`` is given.
+    """
+    if agg is reference or agg.get(key) is None or reference.get(key) is None:
+        return "–"
+    try:
+        if not differs(agg, reference, key, n_sd, yardstick_sd):
+            return f"within {n_sd:g} sd"
+    except ValueError:
+        return "no spread"
+    return "lower" if float(agg[key]) < float(reference[key]) else "higher"
+
+
+def benchmark_table(rows: Mapping[str, Mapping | None], columns: Iterable[str] = ("median_t_m", "median_r_deg"),
+                    first: str = "model", flag_against: Mapping | None = None, reference: Mapping | None = None,
+                    diff_keys: Iterable[str] = ("median_t_m",), n_sd: float = 2.0,
+                    yardstick: Mapping | None = None, reference_name: str = "PoseNet") -> str:
+    """:func:`seed_table` plus one computed column per ``diff_keys`` against ``reference``.
+
+    ``rows``: label -> :func:`aggregate` dict, or ``None`` for a run missing in this build
+    (shown as "missing", never filled in). Each extra column holds :func:`versus` of the
+    row against ``reference`` (the 2-sd rule); ``yardstick`` is an aggregate whose
+    ``<key>_sd`` serves as the spread of single-seed rows (e.g. the office seed sd).
+    Without ``reference`` the columns hold "–".
+    """
+    cols, keys = list(columns), list(diff_keys)
+    present = {label: agg for label, agg in rows.items() if agg is not None}
+    lines = seed_table(present, cols, first, flag_against).splitlines()
+    head = [f"{COLUMNS.get(k, (k,))[0]} vs {reference_name}" for k in keys]
+    out = [lines[0] + " " + " | ".join(head) + " |", lines[1] + "---:|" * len(keys)]
+    body = iter(lines[2:])
+    n_blank = len(cols) + (flag_against is not None)  # the cells after "missing", before the extra columns
+    for label, agg in rows.items():
+        if agg is None:
+            out.append("| " + " | ".join([str(label), "missing"] + ["–"] * (n_blank + len(keys))) + " |")
+            continue
+        cells = [versus(agg, reference, k, n_sd, None if yardstick is None else yardstick.get(k + "_sd"))
+                 if reference is not None else "–" for k in keys]
+        out.append(next(body) + " " + " | ".join(cells) + " |")
+    return "\n".join(out)
+
+
+def error_cdf(errors: Iterable[float], thresholds: Iterable[float]) -> list[float]:
+    """Empirical CDF: for each threshold, the fraction of ``errors`` (per-frame, (N,)) at most that large."""
+    import bisect
+
+    errs = sorted(float(e) for e in errors)
+    if not errs:
+        raise ValueError("error_cdf: errors is empty")
+    return [bisect.bisect_right(errs, float(x)) / len(errs) for x in thresholds]
+
+
+def pareto_front(points: Mapping[str, tuple[float, float]]) -> list[str]:
+    """Labels of the points no other point dominates, both coordinates to be minimised
+    (e.g. parameters and error), in input order. A point is dominated by one that is no
+    worse on both coordinates and better on at least one."""
+    front = []
+    for a, (xa, ya) in points.items():
+        if not any(xb <= xa and yb <= ya and (xb < xa or yb < ya) for b, (xb, yb) in points.items() if b != a):
+            front.append(a)
+    return front
+
+
+def provenance(records: Mapping[str, Mapping], budget_name: str, code: str) -> dict:
+    """Check that run records are of this build: ``budget == budget_name`` and ``config.code == code``.
+
+    Returns ``{"n", "wrong_budget", "other_code", "no_code", "ok", "sentence"}``: the lists
+    name the records that fail (``no_code``: no code version recorded), ``ok`` is True when
+    none does, ``sentence`` says so in words.
+    """
+    wrong = sorted(n for n, r in records.items() if r.get("budget") != budget_name)
+    no_code = sorted(n for n, r in records.items() if not r.get("config", {}).get("code"))
+    other = sorted(n for n, r in records.items() if r.get("config", {}).get("code") not in (None, "", code))
+    ok = bool(records) and not (wrong or no_code or other)
+    if not records:
+        sentence = "No run records were read: this build has recorded none of the runs this page shows."
+    elif ok:
+        sentence = (f"All {len(records)} run records read here are of this build: budget {budget_name!r} "
+                    f"and code version {code}.")
+    else:
+        parts = []
+        if wrong:
+            parts.append(f"{len(wrong)} of another budget (left out of the tables)")
+        if other:
+            codes = sorted({str(records[n]["config"]["code"]) for n in other})
+            parts.append(f"{len(other)} written by another code version ({', '.join(codes)}, not {code}), "
+                         "so they are not this build's runs")
+        if no_code:
+            parts.append(f"{len(no_code)} without a code version")
+        sentence = f"Of the {len(records)} run records read here, " + "; ".join(parts) + "."
+    return {"n": len(records), "wrong_budget": wrong, "other_code": other, "no_code": no_code, "ok": ok,
+            "sentence": sentence}
