@@ -155,8 +155,8 @@ def train_and_evaluate(
 ) -> RunResult:
     """Build a model with ``build()`` after seeding, train, evaluate on ``test_set``, record.
 
-    Length: ``steps`` optimisation steps (rounded up to whole epochs,
-    :func:`steps_to_epochs`), or ``epochs``; by default the budget's
+    Length: exactly ``steps`` optimisation steps (``fit(max_steps=...)``: the last epoch is
+    cut short and the cosine schedule decays per step), or ``epochs``; by default the budget's
     :func:`standard_steps`. Never wall-clock time, so every machine gives the same
     numbers. ``**fit_kwargs`` go to :func:`apr_small.train.fit` (``lr``, ``batch_size``,
     ``schedule``, ``augment``, ``input_fn``...). The model is the one after the last step
@@ -171,9 +171,12 @@ def train_and_evaluate(
     from .train import default_batch_size, fit
 
     batch = fit_kwargs.get("batch_size") or default_batch_size()  # the batch fit will use
-    if epochs is None:
-        epochs = steps_to_epochs(standard_steps() if steps is None else steps, len(train_set), batch)
-    n_steps = epochs * _steps_per_epoch(len(train_set), batch)
+    if epochs is None:  # exactly `steps` steps: fit cuts the last epoch short
+        n_steps = standard_steps() if steps is None else steps
+        epochs = steps_to_epochs(n_steps, len(train_set), batch)
+        fit_kwargs = dict(fit_kwargs, max_steps=n_steps)
+    else:
+        n_steps = epochs * _steps_per_epoch(len(train_set), batch)
     seed_everything(seed)
     model = build()
     loss_fn = loss if loss is not None else HomoscedasticLoss()
@@ -250,7 +253,10 @@ def steps_to_epochs(steps: int, n_train: int, batch_size: int) -> int:
 
 
 def standard_steps() -> int:
-    """Optimisation steps of a standard run: smoke 6, book 1,000, full 6,000 (at :data:`STANDARD_FIT`'s batch)."""
+    """Optimisation steps of a standard run: smoke 6, book 1,000, full 6,000 (at :data:`STANDARD_FIT`'s batch).
+
+    Exact since ``fit(max_steps=...)`` (the last epoch is cut short); before, they were
+    rounded up to whole epochs (1,050 at batch 32)."""
     return by_budget(smoke=6, book=1000, full=6000)
 
 

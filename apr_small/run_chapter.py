@@ -13,7 +13,9 @@ machine), so two chapters side by side get through about 1.3-1.7 times as much w
 same time. Chapters that share a scene or a training run wait for each other through the
 caches' file locks (:func:`apr_small.results.file_lock`). The chapters of the
 ``Benchmarks`` part read every other chapter's runs and time the models, so they run last,
-alone, with the default number of threads.
+alone, with the default number of threads. The others start in reverse book order: the
+later chapters train the most, so starting them first leaves the short early chapters to
+fill the gaps at the end.
 
 ``--jupyter-cache DIR`` stores each executed notebook in the jupyter-cache that the book
 build reads (``execute_notebooks: cache`` in ``_config.yml``), keyed as MyST-NB keys it, so
@@ -152,6 +154,8 @@ def run_parallel(chapters: list[Path], out_dir: Path, budget_name: str, jobs: in
 
     last = set(last or ())
     first = [c for c in chapters if c not in last]
+    if jobs > 1:  # the later chapters train the most: start them first, fill in with the short ones
+        first = first[::-1]
     final = [c for c in chapters if c in last]
     cache = None
     if cache_dir is not None:

@@ -372,6 +372,7 @@ def fit(
     grad_clip: float | None = None,
     callback: Callable[[int, History], None] | None = None,
     channels_last: bool = True,
+    max_steps: int | None = None,
 ) -> History:
     """Train ``model`` on ``train_set``; return the :class:`History`. The model is trained in place.
 
@@ -380,6 +381,9 @@ def fit(
     Default: :class:`~apr_small.losses.HomoscedasticLoss` (L1, learned weights). An
     ``nn.Module`` loss has its parameters trained and checkpointed.
     epochs: number of epochs (default by budget: smoke 2, book 30, full 100);
+    max_steps: stop after exactly this many optimisation steps (the last epoch is cut short);
+    ``epochs`` defaults to the whole epochs that hold them, and a cosine schedule then
+    decays per step over ``max_steps`` instead of per epoch;
     time_budget_s: stop after this much training time (then ``epochs`` is only an upper
     bound, default 10000, and a cosine schedule follows the elapsed fraction of the budget).
     lr, backbone_lr (default ``lr``), weight_decay: Adam; loss_lr (default ``lr``): the
@@ -416,9 +420,17 @@ def fit(
     from .evaluate import pose_metrics, predict  # local import: evaluate imports nothing from here
     from .losses import HomoscedasticLoss
 
+    batch_size = batch_size or default_batch_size()
+    if max_steps is not None:
+        if max_steps < 1 or time_budget_s is not None:
+            raise ValueError(f"max_steps must be >= 1 and cannot be combined with time_budget_s, got {max_steps}")
+        per_epoch = max(1, len(train_set) // batch_size) if len(train_set) > batch_size else 1
+        if epochs not in (None, math.ceil(max_steps / per_epoch)):
+            raise ValueError(f"max_steps={max_steps} at {per_epoch} steps per epoch needs "
+                             f"{math.ceil(max_steps / per_epoch)} epochs, got epochs={epochs}; leave epochs unset")
+        epochs = math.ceil(max_steps / per_epoch)
     if epochs is None:
         epochs = 10_000 if time_budget_s is not None else by_budget(smoke=2, book=30, full=100)
-    batch_size = batch_size or default_batch_size()
     if epochs < 1 or batch_size < 1:
         raise ValueError(f"epochs and batch_size must be >= 1, got {epochs}, {batch_size}")
     if schedule not in ("cosine", "step", None):
@@ -453,7 +465,8 @@ def fit(
     # fused: one kernel for all parameters instead of ~10 small ops per tensor; measured on the
     # 2-core build machine, a PoseNet-tiny batch-32 step 27 -> 22 ms (CA-Net tiny 70 -> 67 ms)
     optimizer = torch.optim.Adam(param_groups(model, lr, backbone_lr, weight_decay, loss_fn, loss_lr), fused=True)
-    if schedule == "cosine" and time_budget_s is None:
+    per_step_cosine = schedule == "cosine" and max_steps is not None  # set per step in the loop
+    if schedule == "cosine" and time_budget_s is None and max_steps is None:
         scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _Cosine(epochs))
     elif schedule == "step" and time_budget_s is None:
         scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=max(1, (2 * epochs) // 3), gamma=0.1)
@@ -466,6 +479,8 @@ def fit(
                world=world, grad_clip=grad_clip, val_every=val_every, channels_last=channels_last)
     if loss_lr is not None:  # only when set, so the description of every other run is unchanged
         cfg["loss_lr"] = loss_lr
+    if max_steps is not None:
+        cfg["max_steps"] = max_steps
     spec = _run_spec(model, train=train_set, val=val_set, loss=loss_fn, augment=augment,
                      input_fn=None if input_fn is _default_input else input_fn, **cfg)
     spec_json = json.dumps(spec, sort_keys=True, default=str)
@@ -538,7 +553,15 @@ def fit(
             model.train()
             total, count = torch.zeros((), dtype=torch.float64), 0
             step = 0
+            done = epoch * len(loader)  # steps of the epochs before this one
             for step, batch in enumerate(loader, start=1):
+                if max_steps is not None and done + step > max_steps:
+                    step -= 1
+                    break
+                if per_step_cosine:
+                    factor = 0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * (done + step - 1) / max_steps))
+                    for g, b in zip(optimizer.param_groups, base_lrs):
+                        g["lr"] = b * factor
                 batch = _to(batch, device)
                 if augment is not None:
                     batch["image"] = augment(batch["image"], aug_gen)

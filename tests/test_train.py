@@ -106,3 +106,33 @@ def test_param_groups_and_plain_loss(data):
     assert 1 <= h.epochs < 50 and h.s_t[-1] is None and seen
     with pytest.raises(ValueError, match="schedule"):
         fit(m, train, epochs=1, schedule="linear", progress=False)
+
+
+def test_max_steps_stops_exactly_and_decays_the_cosine_per_step():
+    """fit(max_steps=N) takes exactly N optimisation steps (the last epoch cut short), and the
+    cosine factor reaches its floor at the last step, not at the last whole epoch."""
+    import math
+
+    from _fake_data import PoseColourDataset
+    from apr_small.models import build_model
+    from apr_small.train import fit
+
+    data = PoseColourDataset(40, 16, seed=0)          # 40 frames at batch 8: 5 steps per epoch
+    model = build_model("posenet", "tiny")
+    seen = []
+    orig = torch.optim.Adam.step
+
+    def counting_step(self, *a, **k):
+        seen.append(self.param_groups[0]["lr"])
+        return orig(self, *a, **k)
+
+    torch.optim.Adam.step = counting_step
+    try:
+        h = fit(model, data, max_steps=12, batch_size=8, lr=1e-2, seed=0, progress=False)
+    finally:
+        torch.optim.Adam.step = orig
+    assert len(seen) == 12 and h.epoch == [1, 2, 3]       # 5 + 5 + 2 steps
+    expected = [1e-2 * (0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * i / 12))) for i in range(12)]
+    assert seen == pytest.approx(expected, rel=1e-9)
+    with pytest.raises(ValueError, match="epochs"):
+        fit(model, data, max_steps=12, epochs=5, batch_size=8, progress=False)
