@@ -264,6 +264,7 @@ def standard_steps() -> int:
 # models costs ~0.8-0.9 of a batch-32 step (per-step overhead dominates), so a run took as
 # long as at batch 32 (CA-Net 75 s, PoseNet 25-44 s) and was less accurate (office, 3 seeds,
 # 0.268 m against 0.247 m at batch 32 and lr 1e-3).
+#: the training protocol of every chapter's standard runs (see the comments above)
 STANDARD_FIT = {"lr": 2e-3, "batch_size": 32, "schedule": "cosine", "weight_decay": 0.0}
 
 #: the seeds of a headline comparison: run ``<name>``, ``<name>_seed1``, ``<name>_seed2``

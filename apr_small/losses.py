@@ -5,16 +5,16 @@ graph models: ``(B, T, 3)`` / ``(B, T, 4)``); extra keys of a target (``depth``,
 ``K``, ``T_wc``...) are ignored unless a loss needs them. Quaternions are wxyz,
 poses camera-to-world (see :mod:`apr_small.geometry`).
 
-========================  ==========================================================
-function / class          equation
-========================  ==========================================================
-:func:`posenet_loss`      Eq. (3) of the VGG-CA-SPM paper (PoseNet 2015, beta weight)
-:class:`HomoscedasticLoss`  Kendall & Cipolla 2017; Eq. (14) of CA-Net; Eq. (7) of TransAPR
-:func:`reprojection_loss` Kendall & Cipolla 2017, geometric reprojection loss
-:func:`homography_loss`   Eq. (5) of CoHatNet (Boittiaux et al. 2022), closed form
-:func:`sequence_loss`     Eq. (6) of TransAPR (MapNet-style absolute + relative)
-:func:`graph_loss`        graph loss of Xue et al. 2020 (MV-GNN)
-========================  ==========================================================
+============================  ==========================================================
+function / class              equation
+============================  ==========================================================
+:func:`posenet_loss`          Eq. (3) of the VGG-CA-SPM paper (PoseNet 2015, beta weight)
+:class:`HomoscedasticLoss`    Kendall & Cipolla 2017; Eq. (14) of CA-Net; Eq. (7) of TransAPR
+:func:`reprojection_loss`     Kendall & Cipolla 2017, geometric reprojection loss
+:func:`homography_loss`       Eq. (5) of CoHatNet (Boittiaux et al. 2022), closed form
+:func:`sequence_loss`         Eq. (6) of TransAPR (MapNet-style absolute + relative)
+:func:`graph_loss`            graph loss of Xue et al. 2020 (MV-GNN)
+============================  ==========================================================
 """
 
 from __future__ import annotations
@@ -257,7 +257,7 @@ def reprojection_loss(pred: dict, target: dict, points_world, K, max_px: float =
     of this course: a clipped point gives no gradient), and points in front of the true
     camera but behind (depth < ``min_depth``) the predicted one are projected with their
     depth clamped to ``min_depth`` (so the loss stays finite). ``norm`` is ``"l1"`` (the
-    paper's choice, |du| + |dv|) or ``"l2"`` (Euclidean pixel distance).
+    paper's choice, ``|du| + |dv|``) or ``"l2"`` (Euclidean pixel distance).
     """
     t_hat, q_hat, t, q = _pair(pred, target)
     X = torch.as_tensor(points_world).to(t_hat)
@@ -406,7 +406,7 @@ def graph_loss(pred: dict, target: dict, edges, abs_loss: Callable, rel_loss: Ca
     and ``rel_loss`` (default: ``abs_loss``) are losses on pose dicts, e.g.
     :class:`HomoscedasticLoss` with ``rotation="l1_log"`` (the d of the paper). The relative
     poses ``w_ij`` are :func:`relative_poses` of the predicted and of the true poses.
-    Both losses average over their inputs, which gives the 1/|V| and 1/|E| of the paper.
+    Both losses average over their inputs, which gives the ``1/|V|`` and ``1/|E|`` of the paper.
     A predicted ``log_q`` (B, N, 3) goes to the absolute term (see :class:`HomoscedasticLoss`).
     """
     t_hat, q_hat, t, q = _pair(pred, target)

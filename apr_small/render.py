@@ -2,7 +2,7 @@
 
 The world is a list of ``P`` planar rectangles ("quads"). Quad ``p`` has a corner
 ``p0``, two edge vectors ``a`` (texture right) and ``b`` (texture down), a texture and a
-tint. A point ``X`` of its plane has texture coordinates
+tint. A point ``X`` of its plane has texture coordinates::
 
     s = (X - p0) . a / |a|^2,    r = (X - p0) . b / |b|^2,
 
@@ -122,7 +122,7 @@ def _sample(atlas: torch.Tensor, tex: torch.Tensor, x: torch.Tensor, y: torch.Te
 
 
 def shade(depth, idx, s, r, dn, d, o, quads: Quads, n, atlas, light: Light, light_scale=None):
-    """Colour (N, HW, 3) of each hit: ``albedo * color * (ambient + intensity * max(0, n . l))``.
+    """Colour (N, HW, 3) of each hit: ``albedo * color * (ambient + intensity * max(0, dot(n, l)))``.
 
     ``n`` (P, 3) or (N, P, 3) unit normals, flipped towards the camera; ``l`` the unit vector
     to the light. Rays that hit nothing get the sky colour.

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Iterable, Mapping
 
+#: ``{metric key: (column header, format)}`` of the results tables
 COLUMNS = {
     "median_t_m": ("median t (m)", "{:.3f}"),
     "median_r_deg": ("median R (deg)", "{:.2f}"),

@@ -2,14 +2,14 @@
 
 Each scene echoes a trait of the real benchmarks the papers use:
 
-========== ===================================================================
+=========== ===================================================================
 ``office``  rich texture (posters, wood, carpet), ~4 m x 3 m of camera positions (7-Scenes office/chess)
 ``fire``    low texture: plain warm plaster walls, a dark fireplace (7-Scenes fire)
 ``stairs``  repetitive texture: identical steps, regular brick walls (7-Scenes stairs)
 ``heads``   small extent: a table top seen from within ~1 m (7-Scenes heads)
 ``street``  a large outdoor facade, tens of metres, sky (Cambridge Landmarks scale)
 ``dynamic`` moving boxes and different lighting in train and test
-========== ===================================================================
+=========== ===================================================================
 
 World frame: metres, **+z up**, floor at z = 0. Poses are camera-to-world (x right,
 y down, z forward). ``get_scene(name)`` returns a :class:`Scene`; ``Scene.render`` is

@@ -170,6 +170,7 @@ class CentredWindows(torch.utils.data.Dataset):
         return torch.cat(out)
 
     def set_epoch(self, epoch: int) -> None:
+        """Use the subsample of epoch ``epoch`` (0-based) from now on."""
         self.epoch = epoch
         self._centres = self.centres_of_epoch(epoch)
 

@@ -19,6 +19,7 @@ from ..results import atomic_write, atomic_write_text, file_lock
 from ..scenes import get_scene
 from .formats import _hw
 
+#: version of the rendered data: part of every cached scene's key
 DATA_VERSION = "2"
 
 #: the modules whose source defines what a synthetic frame looks like (hashed into the cache key)
@@ -74,6 +75,7 @@ class SyntheticScene(torch.utils.data.Dataset):
     """
 
     DEFAULTS = {"train": (32, 150), "test": (2, 200), "novel": (1, 200)}
+    #: the first sequence number of each split
     FIRST_SEQ = {"train": 1, "test": 1001, "novel": 2001}
 
     def __init__(self, name: str, split: str = "train", image_size=64, n_seq: int | None = None,

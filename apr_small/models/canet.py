@@ -83,6 +83,7 @@ from .posenet import PoseHead
 __all__ = ["CANet", "VARIANTS", "adapted_groups", "cam_factory", "cbam_factory", "canet_loss",
            "build_canet", "PAPER", "TINY"]
 
+#: the attention variants of CA-Net's ablation
 VARIANTS = ("plain", "cbam", "cam", "cam_dam")
 KERNELS = (3, 5, 7, 9)
 

@@ -309,7 +309,7 @@ class RelativeAttention(nn.Module):
     """Multi-head self-attention with a relative-position bias (CoAtNet); Eq. (2) of CoHatNet.
 
     ``Q = X W_Q``, ``K = X W_K`` with ``heads`` heads of ``dim_head``; ``V = X W_V`` (``dim_out`` wide),
-    or -- CoHatNet -- a ``V`` handed to :meth:`forward` (``value_proj=False``); ``V`` is split into
+    or -- CoHatNet -- a ``V`` handed to ``forward`` (``value_proj=False``); ``V`` is split into
     ``heads`` groups of ``dim_out / heads`` channels. Head outputs are concatenated and, with
     ``out_proj``, mixed by ``W_O`` (``dim_out x dim_out`` with bias).
 
