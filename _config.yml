@@ -53,7 +53,26 @@ sphinx:
     - apr_small.sphinx_runs
     # per-chapter numbers: Exercise 8.4, Eq. (8.3), Theorem 5.1 (the chapter is the file's NN_ prefix)
     - apr_small.book_numbering
+    # book/api.md: the API reference, one page per module, generated from the docstrings
+    - sphinx.ext.autodoc
+    - sphinx.ext.autosummary
+    # code mentions in the chapters (`fit`, `experiments.standard_fit()`) link to the API reference
+    - apr_small.sphinx_apilinks
   config:
+    # autosummary writes the module pages into book/api/ (git-ignored) at each build, from
+    # book/_templates/autosummary/module.rst; apr_small.sphinx_apilinks keeps them in the build
+    # although they are not in _toc.yml (only_build_toc_files).
+    autosummary_generate: true
+    templates_path: ["book/_templates"]
+    autodoc_member_order: bysource
+    # a method without its own docstring (forward) is not documented with torch's text
+    autodoc_inherit_docstrings: false
+    # External types in signatures (torch, numpy, pathlib, ...) have no target offline (no
+    # intersphinx): nitpicky mode must not report them. Our own names must all resolve.
+    nitpick_ignore_regex:
+      - ["py:.*", "^(?!apr_small\\.).*\\..*"]
+      # private base classes (show-inheritance) and type variables are not documented
+      - ["py:class", "^apr_small\\.(\\w+\\.)*(_\\w+|T)$"]
     nb_execution_raise_on_error: true
     # No widget scripts from CDNs: the book must work offline; each widget has a static figure beside it.
     nb_ipywidgets_js: {}
@@ -68,7 +87,9 @@ sphinx:
     mathjax_path: mathjax/tex-chtml.js
     math_numfig: true
     math_eqref_format: "Eq. ({number})"
-    suppress_warnings: ["mystnb.unknown_mime_type"]
+    # etoc.toctree: the toctrees that autosummary puts into book/api.md and the package pages
+    # (their module pages, not in _toc.yml) are intended
+    suppress_warnings: ["mystnb.unknown_mime_type", "etoc.toctree"]
     html_show_copyright: true
     mathjax3_config:
       tex:

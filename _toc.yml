@@ -29,5 +29,6 @@ parts:
   - caption: For instructors and maintainers
     chapters:
       - file: book/instructors
+      - file: book/api
       - file: book/build_report
       - file: book/bibliography
