@@ -641,3 +641,11 @@ def _head_index(optimizer) -> int:
         if g.get("name") == "head":
             return i
     return 0
+
+
+if __name__ == "__main__":  # python -m apr_small.train: the command line (the package's copy, not this __main__ one)
+    import sys
+
+    from apr_small.cli_train import main
+
+    sys.exit(main())
