@@ -289,21 +289,49 @@ def _epoch_line(epoch: int, epochs: int, h) -> str:
     return " | ".join(parts)
 
 
+def _join_process_group(device) -> None:
+    """Create the process group here, not in :func:`~apr_small.train.fit`, so that it is never freed.
+
+    torch 2.13's gloo group joins its worker threads when it is freed, holding the GIL, while a
+    worker may still need the GIL to free the tensors of a finished collective: freed at the end
+    of ``fit`` (with its DDP wrapper), it deadlocked 3 of 6 two-process CPU runs on a busy 2-core
+    machine (both processes stuck in ``~ProcessGroupGloo``; a barrier before it did not help). A group that ``fit`` did not create is left alone, and :func:`main`
+    ends a distributed process with ``os._exit`` (after flushing), which frees nothing.
+    """
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+        _OWN_GROUP.append(True)
+
+
+_OWN_GROUP: list = []
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Run the command with ``argv`` (default ``sys.argv[1:]``); return the exit status."""
+    """Run the command with ``argv`` (default ``sys.argv[1:]``); return the exit status.
+
+    Under ``torchrun`` (``WORLD_SIZE`` > 1) a process whose process group this command created
+    does not return: it flushes its output and ends with ``os._exit(status)``
+    (:func:`_join_process_group` says why)."""
     saved_budget = os.environ.get("APR_BUDGET")
     rank, world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
     try:
-        return _main(argv, rank, world)
+        code = _main(argv, rank, world)
     except CliError as err:
         prefix = f"rank {rank}: " if world > 1 and rank else ""
         print(f"python -m apr_small.train: error: {prefix}{err}", file=sys.stderr)
-        return EXIT_USAGE
+        code = EXIT_USAGE
     finally:  # --budget holds for this call only (main may be called in-process, by tests)
         if saved_budget is None:
             os.environ.pop("APR_BUDGET", None)
         else:
             os.environ["APR_BUDGET"] = saved_budget
+    if _OWN_GROUP:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
 
 
 def _main(argv, rank: int, world: int) -> int:
@@ -370,6 +398,8 @@ def _main(argv, rank: int, world: int) -> int:
         if rank == 0:
             tqdm.write(_epoch_line(epoch, epochs, history))
 
+    if world > 1:
+        _join_process_group(device)
     start = time.perf_counter()
     try:
         history = fit(model, task["train"], val_set=task["val"] if args.val_every else None, loss=task["loss"],
