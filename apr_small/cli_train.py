@@ -16,8 +16,8 @@ test split, the arguments, the training seconds, the history) and the checkpoint
 The protocol is the chapters' (our choices, stated in :mod:`apr_small.experiments`):
 :func:`~apr_small.experiments.standard_fit` (Adam, :data:`~apr_small.experiments.STANDARD_FIT`'s
 learning rate and batch, cosine decay, colour jitter) for
-:func:`~apr_small.experiments.standard_steps` optimisation steps rounded up to whole
-epochs, the last model evaluated. With the defaults, ``--model posenet --scene office``
+:func:`~apr_small.experiments.standard_steps` optimisation steps exactly (the last epoch
+cut short, the cosine decaying per step), the last model evaluated. With the defaults, ``--model posenet --scene office``
 trains exactly the run of :func:`apr_small.experiments.baseline` and gives the same
 numbers. Sequence and multi-view models are trained as chapters 11 and 12 train them
 (:data:`SEQUENCE_PROTOCOL`, :data:`VIEW_PROTOCOL`).
@@ -106,7 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
     fitg = p.add_argument_group("training")
     fitg.add_argument("--epochs", type=_number(int, 1),
                       help=f"epochs (protocol: the standard run's optimisation steps, "
-                           f"{_per_budget(standard_steps)}, rounded up to whole epochs)")
+                           f"{_per_budget(standard_steps)}, exactly: the last epoch is cut short)")
     fitg.add_argument("--batch-size", type=_number(int, 1),
                       help=f"global batch: images, windows (transapr) or view groups (mvgnn) per step "
                            f"(protocol: {STANDARD_FIT['batch_size']} images; transapr "
@@ -376,6 +376,7 @@ def _main(argv, rank: int, world: int) -> int:
         raise CliError(f"--batch-size {batch} is the global batch and must divide among the {world} processes "
                        f"(each takes batch / {world}); pass a multiple of {world}")
     n_train = len(task["train"])
+    max_steps = None if args.epochs else standard_steps()  # the protocol's exact steps, as in the book
     epochs = args.epochs or steps_to_epochs(standard_steps(), n_train, batch)
     if rank == 0:
         _check_out(args.out)
@@ -405,7 +406,7 @@ def _main(argv, rank: int, world: int) -> int:
         history = fit(model, task["train"], val_set=task["val"] if args.val_every else None, loss=task["loss"],
                       epochs=epochs, seed=args.seed, checkpoint_dir=ckpt, resume=args.resume,
                       progress=not args.no_progress, device=device, val_every=max(1, args.val_every),
-                      callback=each_epoch, **kw)
+                      callback=each_epoch, max_steps=max_steps, **kw)
     except CheckpointError as err:
         raise CliError(f"{err} From the command line: delete it, or pass another --run or --out.") from None
     except TrainingDiverged as err:
