@@ -232,9 +232,28 @@ def main(argv: list[str] | None = None) -> int:
     except RuntimeError as err:
         print(err, file=sys.stderr)
         return 1
-    print(f"total: {sum(seconds.values()):.1f} s of execution in {time.perf_counter() - start:.1f} s "
-          f"({args.jobs} at a time)")
+    wall = time.perf_counter() - start
+    print(f"total: {sum(seconds.values()):.1f} s of execution in {wall:.1f} s ({args.jobs} at a time)")
+    write_summary(args.out / EXECUTION_SUMMARY, seconds, wall, args.jobs, args.budget, last)
     return 0
+
+
+#: written by ``--jobs``/``--jupyter-cache`` runs next to the executed notebooks; the build report reads it
+EXECUTION_SUMMARY = "execution.json"
+
+
+def write_summary(path: Path, seconds: dict, wall: float, jobs: int, budget_name: str, last: set) -> None:
+    """Record a parallel execution (chapter seconds, wall time, jobs) for the build report."""
+    import json
+    from datetime import datetime, timezone
+
+    from .results import atomic_write_text
+
+    atomic_write_text(Path(path), json.dumps({
+        "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"), "budget": budget_name,
+        "jobs": jobs, "cpus": os.cpu_count(), "wall_s": round(wall, 1),
+        "chapters": {p.as_posix(): round(s, 1) for p, s in seconds.items()},
+        "alone": sorted(p.as_posix() for p in last)}, indent=1))
 
 
 if __name__ == "__main__":

@@ -13,7 +13,7 @@ from __future__ import annotations
 from docutils import nodes
 from sphinx.util.docutils import SphinxDirective
 
-__all__ = ["setup", "collect_runs"]
+__all__ = ["setup", "collect_runs", "execution_sentence"]
 
 
 class runs_table_node(nodes.General, nodes.Element):  # noqa: N801 (docutils node naming)
@@ -94,8 +94,50 @@ def _fill(app, doctree, docname):
                                   "training seconds", "runs"], rows))
 
 
+class execution_node(nodes.General, nodes.Element):  # noqa: N801
+    pass
+
+
+class ExecutionSummary(SphinxDirective):
+    def run(self):
+        return [execution_node()]
+
+
+def execution_sentence(summary: dict | None) -> str:
+    """One sentence on how the chapters of this build were executed (``run_chapter``'s summary)."""
+    if not summary:
+        return ("No record of a parallel execution was found (_build/executed/execution.json): the chapters "
+                "were executed by the book build itself, one at a time.")
+    chapters = summary.get("chapters", {})
+    total = sum(chapters.values())
+    alone = summary.get("alone") or []
+    return (f"This build executed its {len(chapters)} chapters {summary.get('jobs')} at a time, one torch thread "
+            f"each" + (f" ({', '.join(alone)} afterwards, alone)" if alone else "") +
+            f", on a machine with {summary.get('cpus')} CPU cores: {total:,.0f} s of chapter execution in "
+            f"{summary.get('wall_s', 0):,.0f} s ({summary.get('wall_s', 0) / 60:.1f} min) of wall-clock time, "
+            f"finished {summary.get('finished')}, budget {summary.get('budget')}.")
+
+
+def _fill_execution(app, doctree, docname):
+    import json
+    from pathlib import Path
+
+    from .run_chapter import EXECUTION_SUMMARY
+
+    for node in list(doctree.findall(execution_node)):
+        path = Path(app.srcdir) / "_build" / "executed" / EXECUTION_SUMMARY
+        try:
+            summary = json.loads(path.read_text())
+        except (OSError, ValueError):
+            summary = None
+        node.replace_self(nodes.paragraph(text=execution_sentence(summary)))
+
+
 def setup(app):
     app.add_node(runs_table_node)
+    app.add_node(execution_node)
     app.add_directive("apr-runs-table", RunsTable)
+    app.add_directive("apr-execution-summary", ExecutionSummary)
+    app.connect("doctree-resolved", _fill_execution)
     app.connect("doctree-resolved", _fill)
     return {"parallel_read_safe": True, "parallel_write_safe": True}

@@ -78,3 +78,22 @@ def test_run_key_and_resume_check_share_one_description():
     assert runspec.spec_digest(runspec.describe({"lr": 1e-3})) != runspec.spec_digest(runspec.describe({"lr": 1e-2}))
     diffs = runspec.spec_diff({"a": {"b": 1, "c": 2}, "d": 3}, {"a": {"b": 1, "c": 5}, "d": 3})
     assert diffs == [("a.c", 2, 5)]
+
+
+def test_parallel_execution_summary_reaches_the_build_report(tmp_path):
+    """run_chapter --jobs writes a summary (chapter seconds, wall time, jobs) that the build
+    report's sentence states; without one, the sentence says so instead of inventing numbers."""
+    import json
+
+    from apr_small.sphinx_runs import execution_sentence
+
+    path = tmp_path / run_chapter.EXECUTION_SUMMARY
+    run_chapter.write_summary(path, {Path("chapters/01_a.md"): 10.04, Path("chapters/50_b.md"): 5.0}, 12.34, 2,
+                              "smoke", {Path("chapters/50_b.md")})
+    summary = json.loads(path.read_text())
+    assert summary["chapters"] == {"chapters/01_a.md": 10.0, "chapters/50_b.md": 5.0}
+    assert summary["wall_s"] == 12.3 and summary["jobs"] == 2 and summary["alone"] == ["chapters/50_b.md"]
+    text = execution_sentence(summary)
+    assert "2 chapters 2 at a time" in text and "15 s of chapter execution in 12 s" in text
+    assert "chapters/50_b.md afterwards, alone" in text and "budget smoke" in text
+    assert "No record" in execution_sentence(None)
