@@ -35,7 +35,7 @@ from .runspec import describe as _describe  # one description of a run, shared w
 
 __all__ = ["code_version", "scene_data", "novel_data", "condition_data", "default_image_size", "train_and_evaluate", "RunResult",
            "STANDARD_FIT", "standard_steps", "standard_fit", "standard_run", "seed_runs", "seed_name", "baseline",
-           "baseline_seeds", "HEADLINE_SEEDS", "steps_to_epochs", "set_chapter"]
+           "baseline_seeds", "HEADLINE_SEEDS", "steps_to_epochs", "set_chapter", "evaluate_novel"]
 
 
 @functools.lru_cache(maxsize=1)
@@ -234,6 +234,25 @@ def _record(run_name: str, key: str, metrics: dict, config: dict, history, from_
             return
     extra = {"key": key, "chapter": chapter, "from_cache": from_cache, "train_s": trained, "reused_by": []}
     record_run(run_name, metrics, dict(config, **extra), history=history)
+
+
+def evaluate_novel(result: RunResult, scene: str, evaluate_fn: Callable | None = None,
+                   input_fn: Callable | None = None, image_size: int | None = None) -> dict:
+    """Evaluate a trained run on ``scene``'s novel-viewpoint split; record it as ``<run>_novel``.
+
+    No training: the model of ``result`` as it is. ``evaluate_fn(model, dataset) -> metrics``
+    replaces :func:`apr_small.evaluate.evaluate` (a sequence or multi-view model); ``input_fn``
+    is passed to ``evaluate`` (e.g. RGB-D input). The record names the run it evaluated
+    (``of_run``, ``of_key``), so chapter 50 can set it beside the run's test errors.
+    """
+    from .evaluate import evaluate, record_run
+
+    novel = novel_data(scene, image_size=image_size)
+    metrics = (evaluate(result.model, novel, input_fn=input_fn) if evaluate_fn is None
+               else evaluate_fn(result.model, novel))
+    record_run(f"{result.name}_novel", metrics, {"of_run": result.name, "split": "novel", "scene": scene,
+                                                 "chapter": _CHAPTER["name"], "code": code_version()})
+    return metrics
 
 
 def set_chapter(name: str | None) -> None:

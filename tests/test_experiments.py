@@ -83,3 +83,23 @@ def test_condition_data_keeps_the_test_poses(tmp_path, monkeypatch):
         assert len(ds) == len(test) and torch.equal(ds.T_wc, test.T_wc)
         assert not torch.equal(ds.images, test.images)
     assert torch.equal(experiments.condition_data("dynamic").images, test.images)
+
+
+def test_evaluate_novel_records_the_novel_split_of_a_trained_run(tmp_path, monkeypatch):
+    """evaluate_novel scores the run's model as it is on the scene's novel split, with the
+    same numbers as evaluate() on that split, and records them as <run>_novel naming the run."""
+    monkeypatch.setenv("APR_BUDGET", "smoke")
+    monkeypatch.setenv("APR_RESULTS_DIR", str(tmp_path / "results"))
+    monkeypatch.setenv("APR_SMALL_HOME", str(tmp_path / "home"))
+    from apr_small import experiments, results
+    from apr_small.evaluate import evaluate
+    from apr_small.models import build_model
+
+    run = experiments.standard_run("posenet_office", lambda: build_model("posenet", "tiny"), "office", steps=2)
+    metrics = experiments.evaluate_novel(run, "office")
+    direct = evaluate(run.model, experiments.novel_data("office"))
+    assert metrics["median_t_m"] == pytest.approx(direct["median_t_m"])
+    rec = results.load_result("posenet_office_novel")
+    assert rec["config"]["of_run"] == "posenet_office" and rec["config"]["split"] == "novel"
+    assert rec["metrics"]["median_t_m"] == pytest.approx(direct["median_t_m"], rel=1e-5)
+    assert "steps" not in rec["config"]          # not a training run: the build report does not count it
