@@ -179,14 +179,30 @@ def run_parallel(chapters: list[Path], out_dir: Path, budget_name: str, jobs: in
         print(f"{path}: {secs:.1f} s (APR_BUDGET={budget_name}{', 1 thread' if jobs > 1 and Path(path) not in last else ''})",
               flush=True)
 
+    import multiprocessing
+
+    # Every chapter in a fresh process (spawned, one task per process): in one cold build a
+    # worker that had already executed three chapters lost a kernel reply in its fourth and
+    # waited until the cell timeout. A chapter that fails is executed once more, alone.
+    spawn = multiprocessing.get_context("spawn")
+    retry: list[Path] = []
     for group, workers, threads in ((first, jobs, 1 if jobs > 1 else None), (final, 1, None)):
         if not group:
             continue
-        with ProcessPoolExecutor(max_workers=min(workers, len(group))) as pool:
+        with ProcessPoolExecutor(max_workers=min(workers, len(group)), mp_context=spawn,
+                                 max_tasks_per_child=1) as pool:
             futures = [pool.submit(_execute_job, str(c), str(out_dir), budget_name, threads, cache is not None)
                        for c in group]
             for future in as_completed(futures):
-                collect(*future.result())
+                path, secs, nb_json, error = future.result()
+                if error is not None and Path(path) not in retry:
+                    print(f"{path}: failed; it runs again, alone, after the others:\n{error}", flush=True)
+                    retry.append(Path(path))
+                    continue
+                collect(path, secs, nb_json, error)
+    for path in retry:
+        with ProcessPoolExecutor(max_workers=1, mp_context=spawn, max_tasks_per_child=1) as pool:
+            collect(*pool.submit(_execute_job, str(path), str(out_dir), budget_name, None, cache is not None).result())
     if failed:
         raise RuntimeError(f"{len(failed)} chapter(s) failed:\n\n" + "\n\n".join(failed))
     return seconds
