@@ -232,12 +232,10 @@ def _task(model, train, test, seed: int) -> dict:
 
 
 def _check_out(out: Path) -> None:
-    import tempfile
+    from .train import probe_writable
 
     try:
-        out.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=out):
-            pass
+        probe_writable(out)
     except OSError as err:
         raise CliError(f"--out {out} is not a writable folder ({err.strerror or err}); pass another --out") from None
 

@@ -133,10 +133,7 @@ def _execute_job(path: str, out_dir: str, budget_name: str, threads: int | None,
     else:
         os.environ.pop("OMP_NUM_THREADS", None)
     try:
-        nb = read_chapter(Path(path)) if for_cache else None
-        if nb is None:
-            import jupytext
-            nb = jupytext.read(path)
+        nb = read_chapter(Path(path)) if for_cache else None   # None: execute reads it with jupytext
         seconds = execute(Path(path), Path(out_dir), nb=nb)
         return path, seconds, nbformat.writes(nb) if for_cache else None, None
     except Exception:  # reported by the parent, which fails the whole run

@@ -53,6 +53,7 @@ from .results import atomic_write
 from .runspec import describe, spec_diff, spec_digest
 
 __all__ = ["History", "fit", "default_batch_size", "param_groups", "save_checkpoint", "load_checkpoint", "CHECKPOINT_NAME",
+           "probe_writable",
            "CheckpointError", "TrainingDiverged"]
 
 CHECKPOINT_NAME = "last.pt"
@@ -260,12 +261,17 @@ def _refuse_other_run(path: Path, stored: dict, spec: dict) -> None:
                           f"{what or 'other arguments or model'}{more}. Delete it, or pass resume=False.")
 
 
+def probe_writable(folder: Path) -> None:
+    """Create ``folder`` and a temporary file in it; the ``OSError`` of a read-only place propagates."""
+    folder.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryFile(dir=folder):
+        pass
+
+
 def _check_writable(folder: Path) -> None:
-    """Create ``folder`` and a file in it, so a read-only place is reported before training."""
+    """:func:`probe_writable` before training, with an error that says what to pass instead."""
     try:
-        folder.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=folder):
-            pass
+        probe_writable(folder)
     except OSError as err:
         raise type(err)(err.errno, f"fit: cannot write checkpoints into {folder} ({err.strerror or err}); "
                         "pass another checkpoint_dir (runs of apr_small.experiments are kept under "
