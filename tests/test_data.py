@@ -223,6 +223,67 @@ def test_augment_seeded_and_K_consistent(small):
     assert torch.equal(col["K"], tr.K)
 
 
+
+@pytest.mark.parametrize("fx,fy", [(53.0, 53.0), (60.0, 45.0)])
+def test_roll_item_matches_a_render_of_the_rolled_camera(fx, fy):
+    """roll_item's image is the renderer's view of T_wc R_z(theta), inside the disc it can see."""
+    import math
+
+    from apr_small.camera import intrinsics
+    from apr_small.data import roll_item
+    from apr_small.scenes import get_scene
+
+    scene = get_scene("office")
+    te = SyntheticScene("office", "test", image_size=64, n_seq=1, frames_per_seq=3, cache=False)
+    K = intrinsics(fx, fy, 32.0, 32.0)
+    theta = math.radians(20.0)
+    Rz = torch.eye(4)
+    Rz[:2, :2] = torch.tensor([[math.cos(theta), -math.sin(theta)], [math.sin(theta), math.cos(theta)]])
+    rgb, depth = scene.render(te.T_wc, K, 64, 64)
+    rgb_rolled, depth_rolled = scene.render(te.T_wc @ Rz, K, 64, 64)
+    yy, xx = torch.meshgrid(torch.arange(64) + 0.5 - 32, torch.arange(64) + 0.5 - 32, indexing="ij")
+    disc = (xx ** 2 + yy ** 2).sqrt() < 26          # pixels whose source lies inside the old view
+    for i in range(len(te)):
+        item = {"image": rgb[i], "q": te.q[i], "K": K, "T_wc": te.T_wc[i], "depth": depth[i]}
+        out, wrong = roll_item(item, theta), roll_item(item, -theta)
+        err = (out["image"] - rgb_rolled[i]).abs()[:, disc].mean()
+        unrolled = (rgb[i] - rgb_rolled[i]).abs()[:, disc].mean()
+        assert err < 0.35 * unrolled, (float(err), float(unrolled))
+        assert err < 0.5 * (wrong["image"] - rgb_rolled[i]).abs()[:, disc].mean()
+        assert (out["depth"] - depth_rolled[i]).abs()[:, disc].median() < 0.02
+        assert out["image"].shape == (3, 64, 64) and torch.equal(out["K"], K)
+        torch.testing.assert_close(out["T_wc"], (te.T_wc @ Rz)[i])
+        # the label against scipy: R(q') = R(q) R_z(theta), canonical w >= 0
+        want = Rotation.from_matrix(quat_to_matrix(te.q[i]).double().numpy()) * Rotation.from_euler("z", theta)
+        torch.testing.assert_close(quat_to_matrix(out["q"]).double(), torch.from_numpy(want.as_matrix()),
+                                   atol=1e-5, rtol=0)
+        assert out["q"][0] >= 0
+
+
+def test_roll_augment_is_seeded_and_described(small):
+    import math
+
+    from apr_small.data import RollAugment
+    from apr_small.runspec import describe
+
+    tr, _ = small
+    aug = RollAugment(max_deg=10.0, seed=3)
+    a, b = aug(tr[0], 4), aug(tr[0], 4)
+    assert torch.equal(a["image"], b["image"]) and torch.equal(a["q"], b["q"])
+    angles = [aug.angle(i) for i in range(200)]
+    assert max(abs(x) for x in angles) <= math.radians(10.0) and min(angles) < 0 < max(angles)
+    aug.set_epoch(1)
+    assert aug.angle(4) != RollAugment(max_deg=10.0, seed=3).angle(4)
+    assert describe(RollAugment(10.0, 3)) == describe(aug)           # the epoch is state, not a setting
+    assert describe(RollAugment(10.0, 3)) != describe(RollAugment(20.0, 3))
+    ds = SyntheticScene("office", "train", augment=RollAugment(10.0), **SMALL)
+    assert not torch.equal(ds[0]["q"], tr[0]["q"]) and torch.equal(ds[0]["t"], tr[0]["t"])
+    with pytest.raises(ValueError, match="max_deg"):
+        RollAugment(max_deg=0.0)
+    with pytest.raises(ValueError, match="one .C, H, W. image"):
+        RollAugment()({"image": torch.zeros(2, 3, 8, 8), "q": torch.tensor([1.0, 0, 0, 0]), "K": tr.K}, 0)
+
+
 def test_load_scene_for_chapter(small, tmp_path, monkeypatch):
     tr, te = small
     monkeypatch.delenv("APR_SEVEN_SCENES", raising=False)

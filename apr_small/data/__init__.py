@@ -20,7 +20,7 @@ Modules: :mod:`.formats` (pose/depth files, Cambridge lines, intrinsics),
 chapter loads). ``from apr_small.data import X`` works for every public name.
 """
 
-from .augment import Augment, ColourJitter
+from .augment import Augment, ColourJitter, RollAugment, roll_item
 from .chapter import REAL_SCENE_MAP, load_scene_for_chapter
 from .export import export_7scenes, export_cambridge
 from .formats import (CAMBRIDGE_LAYOUT, SEVEN_SCENES_LAYOUT, T_wc_to_cambridge, cambridge_to_T_wc, check_rigid,
@@ -32,7 +32,7 @@ from .synthetic import DATA_VERSION, SyntheticScene, definition_hash
 
 __all__ = [
     "SyntheticScene", "SevenScenes", "CambridgeLandmarks", "SequenceDataset", "MultiViewDataset",
-    "Augment", "ColourJitter", "export_7scenes", "export_cambridge", "load_scene_for_chapter", "sequence_windows",
+    "Augment", "ColourJitter", "RollAugment", "roll_item", "export_7scenes", "export_cambridge", "load_scene_for_chapter", "sequence_windows",
     "check_rigid", "read_pose_txt", "write_pose_txt", "parse_cambridge_line", "cambridge_to_T_wc",
     "T_wc_to_cambridge", "depth_png_to_metres", "metres_to_depth_png", "resize_item", "seven_scenes_intrinsics",
     "REAL_SCENE_MAP", "DATA_VERSION", "definition_hash", "SEVEN_SCENES_LAYOUT", "CAMBRIDGE_LAYOUT",

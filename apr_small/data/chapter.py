@@ -25,7 +25,8 @@ def load_scene_for_chapter(name: str, split: str, image_size=64, **kw):
     With ``APR_SEVEN_SCENES=/path/to/7scenes`` the indoor scenes (office, fire, stairs, heads)
     load the real 7-Scenes scene of the same name; with ``APR_CAMBRIDGE=/path`` ``street``
     loads ShopFacade and ``dynamic`` KingsCollege (pedestrians, changing light). ``**kw``
-    goes to :class:`SyntheticScene` only.
+    goes to :class:`SyntheticScene` only, except ``augment`` (an item augmentation such as
+    :class:`RollAugment`), which a real dataset applies too.
     """
     if name not in REAL_SCENE_MAP:
         raise ValueError(f"unknown scene {name!r}; known scenes: {', '.join(list_scenes())}")
@@ -33,5 +34,5 @@ def load_scene_for_chapter(name: str, split: str, image_size=64, **kw):
     root = os.environ.get(env)
     if root:
         cls = SevenScenes if env == "APR_SEVEN_SCENES" else CambridgeLandmarks
-        return cls(root, real, split, image_size=image_size)
+        return cls(root, real, split, image_size=image_size, augment=kw.get("augment"))
     return SyntheticScene(name, split, image_size=image_size, **kw)
