@@ -12,7 +12,6 @@ import torch
 from apr_small import geometry as G
 from apr_small import exercises as E
 from apr_small.data import depth_png_to_metres, parse_cambridge_line
-from apr_small.losses import HomoscedasticLoss
 
 
 def fails_with(c, fn, capsys, hint):
@@ -79,22 +78,29 @@ def test_branch_softmax_across_channels_or_interleaved(capsys):
     fails_with(E.check_branch_softmax, interleaved, capsys, "interleaved")
 
 
-def _canet_loss(translation=lambda d: d.abs().sum(-1), rotation=lambda dot: 1 - dot ** 2, regularise=True):
-    def fn(pred, target, beta, gamma):
-        l_t = translation(pred["t"] - target["t"]).mean()
-        l_q = rotation((pred["q"] * target["q"]).sum(-1)).mean()
-        return l_t * math.exp(-beta) + l_q * math.exp(-gamma) + (beta + gamma if regularise else 0.0)
+def _eq14_terms(translation=lambda d: d.abs().sum(-1), rotation=lambda dot: 1 - dot ** 2, eval_mode=True,
+                restore=True):
+    def fn(model, dataset):
+        was = model.training
+        model.train(not eval_mode)
+        torch.manual_seed(0)
+        with torch.no_grad():
+            out = model(torch.stack([d["image"] for d in dataset]))
+        if restore:
+            model.train(was)
+        t = torch.stack([d["t"] for d in dataset])
+        q = torch.stack([d["q"] for d in dataset])
+        q_hat = out["q"] / out["q"].norm(dim=-1, keepdim=True)
+        return torch.stack([translation(out["t"] - t).mean(), rotation((q_hat * q).sum(-1)).mean()])
     return fn
 
 
-def test_canet_loss_says_which_term_is_wrong(capsys):
-    assert E.check_canet_loss(_canet_loss(), strict=True)
-    library = HomoscedasticLoss  # the library's loss passes too (graders should read the code)
-    assert E.check_canet_loss(lambda p, t, b, g: library(b, g, rotation="dot", reduction="norm").double()(p, t),
-                              strict=True)
-    fails_with(E.check_canet_loss, _canet_loss(translation=lambda d: d.norm(dim=-1)), capsys, "translation term")
-    fails_with(E.check_canet_loss, _canet_loss(rotation=lambda dot: 1 - dot.abs()), capsys, "rotation term")
-    fails_with(E.check_canet_loss, _canet_loss(regularise=False), capsys, "regularisers")
+def test_eq14_terms_says_which_term_or_mode_is_wrong(capsys):
+    assert E.check_eq14_terms(_eq14_terms(), strict=True)
+    fails_with(E.check_eq14_terms, _eq14_terms(translation=lambda d: d.norm(dim=-1)), capsys, "L1 norm")
+    fails_with(E.check_eq14_terms, _eq14_terms(rotation=lambda dot: 1 - dot.abs()), capsys, "squares the dot")
+    fails_with(E.check_eq14_terms, _eq14_terms(eval_mode=False), capsys, "eval mode")
+    fails_with(E.check_eq14_terms, _eq14_terms(restore=False), capsys, "training mode")
 
 
 def test_forward_shift_along_the_world_axis_or_backwards(capsys):
@@ -112,3 +118,21 @@ def test_roll_label_multiplied_on_the_wrong_side(capsys):
         return G.quat_mul(qz, q)
 
     fails_with(E.check_roll_label, wrong_side, capsys, "rolled camera")
+
+
+def _balancing_beta(normalise=True, square=False, upside_down=False):
+    def fn(pred, target):
+        q_hat = pred["q"] / pred["q"].norm(dim=-1, keepdim=True) if normalise else pred["q"]
+        d_t, d_q = (pred["t"] - target["t"]).norm(dim=-1), (q_hat - target["q"]).norm(dim=-1)
+        if square:
+            d_t, d_q = d_t ** 2, d_q ** 2
+        ratio = d_t.mean() / d_q.mean()
+        return float(1 / ratio if upside_down else ratio)
+    return fn
+
+
+def test_balancing_beta_normalised_unsquared_and_the_right_way_up(capsys):
+    assert E.check_balancing_beta(_balancing_beta(), strict=True)
+    fails_with(E.check_balancing_beta, _balancing_beta(normalise=False), capsys, "normalise")
+    fails_with(E.check_balancing_beta, _balancing_beta(square=True), capsys, "not their squares")
+    fails_with(E.check_balancing_beta, _balancing_beta(upside_down=True), capsys, "upside down")

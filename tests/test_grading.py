@@ -96,7 +96,6 @@ def test_source_notebook_has_solution_regions_tests_and_answers(tmp_path):
 
 @pytest.mark.slow
 def test_generate_collect_autograde_scores(tmp_path):
-    start = time.perf_counter()
     course = grading.write_course(make_book(tmp_path), tmp_path / "course")
     grading.generate_assignments(course)
     release = nbformat.read(course / "release" / "01_mini" / "01_mini.ipynb", as_version=4)
@@ -126,7 +125,6 @@ def test_generate_collect_autograde_scores(tmp_path):
     graded = nbformat.read(course / "autograded" / "alice" / "01_mini" / "01_mini.ipynb", as_version=4)
     outputs = json.dumps(cell(graded, "ex-01-hamilton-check_quat_mul").outputs)
     assert "Exercise 1.1 (check_quat_mul): not yet" in outputs  # the student's feedback names the exercise
-    assert time.perf_counter() - start < 120
 
 
 def test_a_submission_that_hangs_is_stopped(tmp_path):

@@ -13,7 +13,7 @@ import torch
 from . import as_tensor as _tensor, assert_close, checker
 
 __all__ = ["check_dam_off", "check_psa_groups", "check_cam_conv_params",
-           "check_dam_forward", "check_canet_loss"]
+           "check_dam_forward", "check_eq14_terms"]
 
 CHAPTER = "08_canet"
 
@@ -137,45 +137,47 @@ def check_dam_forward(fn):
 # ----------------------------------------------------------------------------- paper Eq. 14
 
 
-@checker(chapter=CHAPTER, exercise="ex-08-loss", number="8.4",
-         function="canet_loss_mine(pred, target, beta, gamma)")
-def check_canet_loss(fn):
-    """CA-Net's loss (paper Eq. 14) for given beta and gamma (batch mean of per-image terms)."""
-    from ..losses import HomoscedasticLoss
+@checker(chapter=CHAPTER, exercise="ex-08-loss", number="8.4", function="eq14_terms(model, dataset)")
+def check_eq14_terms(fn):
+    """The two unweighted terms of CA-Net's loss (paper Eq. 14), each the mean over a data set's frames.
 
-    g = torch.Generator().manual_seed(14)
-    t = torch.randn(5, 3, generator=g, dtype=torch.float64)
-    q = torch.nn.functional.normalize(torch.randn(5, 4, generator=g, dtype=torch.float64), dim=-1)
-    pred = {"t": t + 0.3 * torch.randn(5, 3, generator=g, dtype=torch.float64),
-            "q": torch.nn.functional.normalize(q + 0.3 * torch.randn(5, 4, generator=g, dtype=torch.float64), dim=-1)}
-    target = {"t": t, "q": q}
-    for beta, gamma in ((0.0, -3.0), (1.0, -2.0)):
-        ref = HomoscedasticLoss(beta, gamma, rotation="dot", reduction="norm").double()
-        with torch.no_grad():
-            l_t, l_q = ref.terms(pred, target)
-            zero = torch.zeros((), dtype=torch.float64)
-            # one term at a time: a perfect translation, then a perfect rotation, then both
-            probes = (
-                ({"t": t, "q": pred["q"]}, ref.combine(zero, l_q), "the rotation term, 1 - <q, q_hat>^2 per "
-                 "image weighted by e^-gamma and averaged over the batch, is wrong"),
-                ({"t": pred["t"], "q": q}, ref.combine(l_t, zero), "the translation term, the L1 norm "
-                 "||t - t_hat||_1 per image weighted by e^-beta and averaged over the batch, is wrong"),
-                (target, ref.combine(zero, zero), "the regularisers + beta + gamma are wrong"),
-            )
-        what = f"CA-Net's loss (paper Eq. 14) with beta={beta}, gamma={gamma}"
-        for probe, expected, which in probes[::-1]:
-            out = _tensor(fn(probe, target, beta, gamma), what)
-            if out.numel() != 1:
-                raise AssertionError(f"{what}: expected a single number, got shape {tuple(out.shape)}")
-            if not torch.allclose(out.reshape(()).to(torch.float64), expected, atol=1e-8):
-                raise AssertionError(f"{what}: {which} (your loss {float(out):.6g}, expected {float(expected):.6g})")
-        with torch.no_grad():
-            expected = ref(pred, target)
-        out = _tensor(fn(pred, target, beta, gamma), what)
-        assert_close(out.reshape(()), expected, what, atol=1e-8)
-    flipped = {"t": pred["t"], "q": -pred["q"]}
-    out = _tensor(fn(flipped, target, 0.0, -3.0), "loss with -q_hat")
+    ``(mean ||t - t_hat||_1, mean 1 - <q, q_hat / ||q_hat||>^2)`` of a model in eval mode (no
+    dropout), as a (2,) tensor; compared with :meth:`apr_small.losses.HomoscedasticLoss.terms`
+    of CA-Net's loss on the same predictions.
+    """
+    from ..models.canet import canet_loss
+    from .ch06_posenet import _seeded_pose_frames, _seeded_tiny_model
+
+    data = _seeded_pose_frames(12, 32, seed=14)
+    model = _seeded_tiny_model("posenet", seed=14)           # dropout on: the checker hands it over in train mode
+    images = torch.stack([d["image"] for d in data])
+    target = {"t": torch.stack([d["t"] for d in data]).double(), "q": torch.stack([d["q"] for d in data]).double()}
     with torch.no_grad():
-        expected = HomoscedasticLoss(0.0, -3.0, rotation="dot", reduction="norm").double()(pred, target)
-    assert_close(out.reshape(()), expected, "CA-Net's loss (paper Eq. 14) must not change when q_hat -> -q_hat",
-                 atol=1e-8)
+        model.eval()
+        out = model(images)
+        model.train()
+        pred = {"t": out["t"].double(), "q": out["q"].double()}
+        l_t, l_q = canet_loss().double().terms(pred, target)
+        dt = pred["t"] - target["t"]
+        q_unit = pred["q"] / pred["q"].norm(dim=-1, keepdim=True)
+        dot = (q_unit * target["q"]).sum(-1)
+    got = _tensor(fn(model, data), "eq14_terms(model, dataset)").reshape(-1).to(torch.float64)
+    if got.numel() != 2:
+        raise AssertionError(f"expected the two terms (mean translation term, mean rotation term), got {got.numel()} "
+                             "numbers")
+    expected = torch.stack([l_t, l_q])
+    if not torch.allclose(got, expected, atol=1e-6):
+        if torch.allclose(got[0], dt.norm(dim=-1).mean(), atol=1e-6):
+            raise AssertionError("the translation term is the L1 norm ||t - t_hat||_1 (a sum of absolute values), "
+                                 "not the Euclidean distance")
+        if torch.allclose(got[1], (1 - dot.abs()).mean(), atol=1e-6):
+            raise AssertionError("the rotation term squares the dot product: 1 - <q, q_hat>^2")
+        if torch.allclose(got[1], (1 - (pred["q"] * target["q"]).sum(-1) ** 2).mean(), atol=1e-6) and \
+                not torch.allclose(got[1], l_q, atol=1e-6):
+            raise AssertionError("normalise the predicted quaternion to unit length before the dot product")
+        raise AssertionError(f"expected terms {expected.numpy().round(6).tolist()}, got "
+                             f"{got.numpy().round(6).tolist()}; is the model in eval mode (no dropout), and "
+                             "are both terms means over the frames?")
+    if not model.training:
+        raise AssertionError("the model was handed over in training mode and came back in eval mode: restore "
+                             "model.train(was) afterwards, or the next training step runs without dropout")

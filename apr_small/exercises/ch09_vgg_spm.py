@@ -89,21 +89,37 @@ def check_spm_valid_tap_fraction(fn):
 # --------------------------------------------------------------------------- paper Eq. 3
 
 
-@checker(chapter=CHAPTER, exercise="ex-09-loss", number="9.4",
-         function="eq3_loss(pred, target, beta)")
-def check_eq3_beta_loss(fn):
-    """The PoseNet beta loss (paper Eq. 3), compared with ``apr_small.losses.posenet_loss``."""
+@checker(chapter=CHAPTER, exercise="ex-09-loss", number="9.4", function="balancing_beta(pred, target)")
+def check_balancing_beta(fn):
+    """The beta at which the two terms of paper Eq. 3 have the same batch mean (a float).
+
+    ``mean ||t - t_hat||_2 / mean ||q - q_hat / ||q_hat|| ||_2`` with the label in the
+    ``w >= 0`` hemisphere, i.e. the ratio of the two terms of
+    :func:`apr_small.losses.posenet_loss` (measured from it at beta 0 and 1).
+    """
     from ..losses import posenet_loss
 
-    g = torch.Generator().manual_seed(9)
-    t, t_hat = torch.randn(6, 3, generator=g), torch.randn(6, 3, generator=g)
-    q = torch.nn.functional.normalize(torch.randn(6, 4, generator=g), dim=-1)
+    g = torch.Generator().manual_seed(93)
+    t, t_hat = torch.randn(8, 3, generator=g, dtype=torch.float64), torch.randn(8, 3, generator=g, dtype=torch.float64)
+    q = torch.nn.functional.normalize(torch.randn(8, 4, generator=g, dtype=torch.float64), dim=-1)
     q = q * torch.where(q[:, :1] < 0, -1.0, 1.0)          # labels in the w >= 0 hemisphere
-    q_hat = 3.0 * torch.randn(6, 4, generator=g)          # not unit: paper Eq. 3 normalises it
+    q_hat = 2.5 * (q + 0.4 * torch.randn(8, 4, generator=g, dtype=torch.float64))   # not unit: Eq. 3 normalises it
     pred, target = {"t": t_hat, "q": q_hat}, {"t": t, "q": q}
-    for beta in (1.0, 7.5, 250.0):
-        assert_close(fn(pred, target, beta), posenet_loss(pred, target, beta=beta), f"loss with beta={beta}",
-                     atol=1e-5, rtol=1e-5)
+    l_t = posenet_loss(pred, target, beta=0.0)
+    l_q = posenet_loss(pred, target, beta=1.0) - l_t
+    expected = float(l_t / l_q)
+    got = fn({k: v.clone() for k, v in pred.items()}, {k: v.clone() for k, v in target.items()})
+    got = float(got)
+    if math.isclose(got, float(l_q / l_t), rel_tol=1e-6):
+        raise AssertionError("upside down: beta multiplies the rotation term, so the balancing beta is the "
+                             "translation term over the rotation term")
+    unnormalised = float((t_hat - t).norm(dim=-1).mean() / (q_hat - q).norm(dim=-1).mean())
+    if math.isclose(got, unnormalised, rel_tol=1e-6):
+        raise AssertionError("normalise the predicted quaternion to unit length first, as Eq. (3) does")
+    squared = float(((t_hat - t) ** 2).sum(-1).mean() / ((q_hat / q_hat.norm(dim=-1, keepdim=True) - q) ** 2).sum(-1).mean())
+    if math.isclose(got, squared, rel_tol=1e-6):
+        raise AssertionError("Eq. (3) uses the norms themselves, not their squares")
+    assert_close(torch.tensor(got), torch.tensor(expected), "the balancing beta", atol=1e-9, rtol=1e-7)
 
 
 # --------------------------------------------------------------------------- zoom and roll
