@@ -26,7 +26,7 @@ def load_scene_for_chapter(name: str, split: str, image_size=64, **kw):
     load the real 7-Scenes scene of the same name; with ``APR_CAMBRIDGE=/path`` ``street``
     loads ShopFacade and ``dynamic`` KingsCollege (pedestrians, changing light). ``**kw``
     goes to :class:`SyntheticScene` only, except ``augment`` (an item augmentation such as
-    :class:`RollAugment`), which a real dataset applies too.
+    :class:`~apr_small.data.augment.RollAugment`), which a real dataset applies too.
     """
     if name not in REAL_SCENE_MAP:
         raise ValueError(f"unknown scene {name!r}; known scenes: {', '.join(list_scenes())}")
