@@ -172,9 +172,6 @@ def check_eq14_terms(fn):
                                  "not the Euclidean distance")
         if torch.allclose(got[1], (1 - dot.abs()).mean(), atol=1e-6):
             raise AssertionError("the rotation term squares the dot product: 1 - <q, q_hat>^2")
-        if torch.allclose(got[1], (1 - (pred["q"] * target["q"]).sum(-1) ** 2).mean(), atol=1e-6) and \
-                not torch.allclose(got[1], l_q, atol=1e-6):
-            raise AssertionError("normalise the predicted quaternion to unit length before the dot product")
         raise AssertionError(f"expected terms {expected.numpy().round(6).tolist()}, got "
                              f"{got.numpy().round(6).tolist()}; is the model in eval mode (no dropout), and "
                              "are both terms means over the frames?")
