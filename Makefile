@@ -22,9 +22,9 @@ $(STAMP): pyproject.toml constraints.txt
 JOBS ?= 2
 book: $(STAMP)
 	rm -rf _build/.jupyter_cache
-	APR_BUDGET=$${APR_BUDGET:-book} $(BIN)/python -m apr_small.run_chapter --all --jobs $(JOBS) --jupyter-cache _build/.jupyter_cache
+	APR_BUDGET=$${APR_BUDGET:-book} $(BIN)/python -m apr_small.booktools.run_chapter --all --jobs $(JOBS) --jupyter-cache _build/.jupyter_cache
 	APR_BUDGET=$${APR_BUDGET:-book} $(BIN)/jupyter-book build . --all -W -n --keep-going
-	$(BIN)/python -m apr_small.html_check _build/html
+	$(BIN)/python -m apr_small.booktools.html_check _build/html
 
 ## Unit tests + every chapter executed in smoke mode.
 test: $(STAMP)
@@ -35,16 +35,16 @@ test: $(STAMP)
 ## $(COURSE) (source/ with solutions for you, release/ for the students). See book/instructors.md.
 COURSE ?= _build/course
 student: $(STAMP)
-	$(BIN)/python -m apr_small.student --out _build/student --nbgrader $(COURSE)
+	$(BIN)/python -m apr_small.booktools.student --out _build/student --nbgrader $(COURSE)
 
 ## Autograde $(COURSE)/submitted/*/$(ASSIGNMENT) (e.g. ASSIGNMENT=01_rotations): student code runs
 ## with APR_BUDGET=smoke and a time limit per notebook; writes feedback and prints the scores.
 grade: $(STAMP)
 	@test -n "$(ASSIGNMENT)" || { echo "usage: make grade ASSIGNMENT=01_rotations [COURSE=$(COURSE)]"; exit 2; }
-	$(BIN)/python -m apr_small.student.grading $(COURSE) $(ASSIGNMENT)
+	$(BIN)/python -m apr_small.booktools.student.grading $(COURSE) $(ASSIGNMENT)
 
 bench: $(STAMP)
-	$(BIN)/python -m apr_small.bench
+	$(BIN)/python -m apr_small.course.bench
 
 clean:
 	rm -rf _build

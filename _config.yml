@@ -8,7 +8,7 @@ exclude_patterns: [_build, .venv, "**.ipynb_checkpoints", ".*", "**/.*", README.
 
 execute:
   # `make book` first executes every chapter, two at a time, into this jupyter-cache
-  # (`python -m apr_small.run_chapter --all --jobs 2 --jupyter-cache _build/.jupyter_cache`),
+  # (`python -m apr_small.booktools.run_chapter --all --jobs 2 --jupyter-cache _build/.jupyter_cache`),
   # after emptying it: outputs can never be stale after apr_small changes. The build then
   # renders the cached outputs; a chapter missing from the cache is executed here.
   execute_notebooks: cache
@@ -50,17 +50,17 @@ sphinx:
     - sphinx_proof
     - sphinx-mathjax-offline
     # the build report's table of this build's training runs
-    - apr_small.sphinx_runs
+    - apr_small.booktools.sphinx.runs
     # per-chapter numbers: Exercise 8.4, Eq. (8.3), Theorem 5.1 (the chapter is the file's NN_ prefix)
-    - apr_small.book_numbering
+    - apr_small.booktools.numbering
     # book/api.md: the API reference, one page per module, generated from the docstrings
     - sphinx.ext.autodoc
     - sphinx.ext.autosummary
     # code mentions in the chapters (`fit`, `experiments.standard_fit()`) link to the API reference
-    - apr_small.sphinx_apilinks
+    - apr_small.booktools.sphinx.apilinks
   config:
     # autosummary writes the module pages into book/api/ (git-ignored) at each build, from
-    # book/_templates/autosummary/module.rst; apr_small.sphinx_apilinks keeps them in the build
+    # book/_templates/autosummary/module.rst; apr_small.booktools.sphinx.apilinks keeps them in the build
     # although they are not in _toc.yml (only_build_toc_files).
     autosummary_generate: true
     templates_path: ["book/_templates"]
@@ -76,7 +76,7 @@ sphinx:
     nb_execution_raise_on_error: true
     # No widget scripts from CDNs: the book must work offline; each widget has a static figure beside it.
     nb_ipywidgets_js: {}
-    # Markdown outputs (result tables from apr_small.report) are parsed as MyST, which has tables.
+    # Markdown outputs (result tables from apr_small.course.report) are parsed as MyST, which has tables.
     nb_render_markdown_format: myst
     nb_execution_show_tb: true
     bibtex_reference_style: author_year

@@ -1,4 +1,5 @@
-"""Matplotlib helpers shared by the chapters: coordinate frames, camera frustums, trajectories.
+"""Matplotlib helpers shared by the chapters: coordinate frames, camera frustums, trajectories,
+error CDFs.
 
 All poses are camera-to-world ``T_wc`` (4x4); the camera looks along its +z axis,
 x right, y down (OpenCV).
@@ -6,7 +7,10 @@ x right, y down (OpenCV).
 
 from __future__ import annotations
 
+from typing import Mapping, Sequence
+
 import numpy as np
+import torch
 
 from .geometry import as_tensor
 
@@ -89,4 +93,68 @@ def plot_trajectory(ax, T_wc, every: int = 10, depth: float = 0.2, color="tab:bl
     if every:
         for Ti in T[::every]:
             plot_frustum(ax, Ti, K=K, image_size=image_size, depth=depth, color=color, alpha=0.6, lw=0.8)
+    return ax
+
+
+def plot_error_cdf(ax, errors: Mapping[str, Sequence[float]], xlabel: str = "translation error [m]",
+                   max_x: float | None = None, log: bool = False):
+    """Cumulative distribution of per-frame errors, one curve per ``{label: errors}``.
+
+    The y axis is the fraction of frames with an error at most x; the median is marked.
+    """
+    for label, e in errors.items():
+        e = np.sort(np.asarray(e, dtype=float))
+        if e.size == 0:
+            continue
+        y = np.arange(1, e.size + 1) / e.size
+        (line,) = ax.step(e, y, where="post", label=f"{label} (median {np.median(e):.3g})")
+        ax.plot([np.median(e)], [0.5], "o", color=line.get_color(), ms=4)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("fraction of frames")
+    ax.set_ylim(0, 1.02)
+    if log:
+        ax.set_xscale("log")
+    elif max_x is not None:
+        ax.set_xlim(0, max_x)
+    else:
+        ax.set_xlim(left=0)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize="small")
+    return ax
+
+
+def plot_trajectories(ax, T_true, t_pred=None, axes: tuple[int, int] | None = None, every: int = 1,
+                      labels: tuple[str, str] = ("ground truth", "predicted"), connect: bool = True):
+    """Ground-truth camera path and predicted positions.
+
+    T_true: (N, 4, 4) camera-to-world poses (or (N, 3) centres); t_pred: (N, 3) or None.
+    On a 3D axes (``apr_small.plotting.axes3d()``) it plots in 3D; otherwise a top view on the
+    two world axes ``axes`` (default: the two of largest spread of the true centres), with a
+    thin line from each true position to its prediction.
+    """
+    T_true = np.asarray(torch.as_tensor(T_true, dtype=torch.float64))
+    c = T_true[:, :3, 3] if T_true.ndim == 3 else T_true
+    p = None if t_pred is None else np.asarray(torch.as_tensor(t_pred, dtype=torch.float64))
+    if p is not None and p.shape != c.shape:
+        raise ValueError(f"t_pred must have shape {c.shape}, got {p.shape}")
+    sel = slice(None, None, max(1, every))
+    if hasattr(ax, "zaxis"):
+        ax.plot(*c.T, "-", color="k", lw=1, label=labels[0])
+        if p is not None:
+            ax.scatter(*p[sel].T, s=6, color="tab:red", label=labels[1])
+        ax.set_xlabel("x [m]"), ax.set_ylabel("y [m]"), ax.set_zlabel("z [m]")
+        ax.legend(fontsize="small")
+        return ax
+    if axes is None:
+        axes = tuple(sorted(np.argsort(c.std(0))[::-1][:2].tolist()))
+    i, j = axes
+    ax.plot(c[:, i], c[:, j], "-" if connect else ".", color="k", lw=1, label=labels[0])
+    if p is not None:
+        for a, b in zip(c[sel], p[sel]):
+            ax.plot([a[i], b[i]], [a[j], b[j]], "-", color="tab:red", lw=0.4, alpha=0.5)
+        ax.scatter(p[sel, i], p[sel, j], s=6, color="tab:red", label=labels[1], zorder=3)
+    ax.set_xlabel(f"{'xyz'[i]} [m]")
+    ax.set_ylabel(f"{'xyz'[j]} [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.legend(fontsize="small")
     return ax

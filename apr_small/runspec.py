@@ -7,7 +7,7 @@ disagree about what "the same run" means:
 
 * :func:`apr_small.train.fit` stores the description in its checkpoint and refuses to
   resume a checkpoint whose description differs (naming the entries that differ);
-* :func:`apr_small.experiments.train_and_evaluate` hashes it into the run key that names
+* :func:`apr_small.course.experiments.train_and_evaluate` hashes it into the run key that names
   the run's checkpoint folder.
 
 Rules (our choices):

@@ -8,7 +8,7 @@ from scipy.spatial.transform import Rotation
 
 from apr_small.baselines import (BASELINE_NAMES, beats, constant_pose, nearest_training_distance,
                                  oracle_nearest_pose, sanity_baselines)
-from apr_small.report import aggregate, compare, differs, seed_table
+from apr_small.course.report import aggregate, compare, differs, seed_table
 
 
 class Poses(torch.utils.data.Dataset):

@@ -5,10 +5,10 @@ import sys
 
 import pytest
 
-from apr_small.book_numbering import chapter_number, renumber
+from apr_small.booktools.numbering import chapter_number, renumber
 
 CONF = '''
-extensions = ["myst_parser", "sphinx_exercise", "sphinx_proof", "apr_small.book_numbering"]
+extensions = ["myst_parser", "sphinx_exercise", "sphinx_proof", "apr_small.booktools.numbering"]
 myst_enable_extensions = ["dollarmath", "amsmath"]
 numfig = True
 math_numfig = True

@@ -6,7 +6,7 @@ import pytest
 import torch
 import torch.nn as nn
 
-from apr_small import experiments
+from apr_small.course import experiments
 from apr_small.data.samplers import (CentredWindows, SequenceDataset, centred_windows, evaluate_centres,
                                      predict_centres)
 from apr_small.evaluate import pose_metrics

@@ -1,4 +1,4 @@
-"""The training command ``python -m apr_small.train`` (apr_small.cli_train): runs, resumes, errors, torchrun."""
+"""The training command ``python -m apr_small.train`` (apr_small.course.cli): runs, resumes, errors, torchrun."""
 
 import json
 import os
@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 
 import apr_small.train as train_module
-from apr_small import experiments
-from apr_small.cli_train import main
+from apr_small.course import experiments
+from apr_small.course.cli import main
 from apr_small.data import SyntheticScene, export_7scenes, export_cambridge
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -3,7 +3,8 @@ import json
 import pytest
 import torch
 
-from apr_small import config, results
+from apr_small import config
+from apr_small.course import results
 
 
 def test_budget_and_by_budget(monkeypatch):

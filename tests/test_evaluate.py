@@ -12,8 +12,10 @@ import torch  # noqa: E402
 
 from _fake_data import PoseColourDataset  # noqa: E402
 from apr_small import geometry as G  # noqa: E402
-from apr_small.evaluate import evaluate, plot_error_cdf, plot_trajectories, pose_metrics, record_run  # noqa: E402
-from apr_small.results import load_result  # noqa: E402
+from apr_small.evaluate import evaluate, pose_metrics
+from apr_small.plotting import plot_error_cdf, plot_trajectories
+from apr_small.course.results import record_run  # noqa: E402
+from apr_small.course.results import load_result  # noqa: E402
 
 
 def test_pose_metrics_hand_values():

@@ -10,7 +10,7 @@ import jupytext
 import pytest
 
 from apr_small import exercises
-from apr_small.student import book_chapters
+from apr_small.booktools.student import book_chapters
 
 ROOT = Path(__file__).resolve().parents[1]
 NAMES = sorted(exercises.REGISTRY)

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from apr_small import experiments, results
+from apr_small.course import experiments, results
 from apr_small.models import build_model
 
 from _fake_data import PoseColourDataset
@@ -26,19 +26,16 @@ def test_train_and_evaluate_records_and_reuses(tmp_path, monkeypatch):
 
 
 def test_a_reused_run_keeps_the_record_of_the_chapter_that_trained_it(tmp_path, monkeypatch):
-    from apr_small.sphinx_runs import collect_runs
+    from apr_small.booktools.sphinx.runs import collect_runs
 
     monkeypatch.setenv("APR_SMALL_HOME", str(tmp_path / "home"))
     monkeypatch.setenv("APR_RESULTS_DIR", str(tmp_path / "results"))
     train, test = PoseColourDataset(40, 32, seed=0), PoseColourDataset(16, 32, seed=1)
     build = lambda: build_model("posenet", "tiny")  # noqa: E731
-    try:
-        experiments.set_chapter("06_first")
-        a = experiments.train_and_evaluate("exp_reuse", build, train, test, steps=4, batch_size=16)
-        experiments.set_chapter("08_later")
-        b = experiments.train_and_evaluate("exp_reuse", build, train, test, steps=4, batch_size=16)
-    finally:
-        experiments.set_chapter(None)
+    monkeypatch.setenv("APR_CHAPTER", "06_first")  # as the chapter runner sets it for a chapter's kernel
+    a = experiments.train_and_evaluate("exp_reuse", build, train, test, steps=4, batch_size=16)
+    monkeypatch.setenv("APR_CHAPTER", "08_later")
+    b = experiments.train_and_evaluate("exp_reuse", build, train, test, steps=4, batch_size=16)
     assert not a.from_cache and b.from_cache
     cfg = results.load_result("exp_reuse")["config"]
     assert cfg["chapter"] == "06_first" and cfg["reused_by"] == ["08_later"] and cfg["steps"] == 4
@@ -53,7 +50,7 @@ def test_code_version_is_stable():
 
 
 def test_test_split_does_not_depend_on_the_training_size():
-    from apr_small.experiments import scene_data
+    from apr_small.course.experiments import scene_data
 
     tr_a, te_a = scene_data("heads", image_size=16)
     tr_b, te_b = scene_data("heads", image_size=16, n_seq=1)
@@ -62,7 +59,7 @@ def test_test_split_does_not_depend_on_the_training_size():
 
 
 def test_steps_are_whole_epochs_and_named_seeds():
-    from apr_small.experiments import seed_name, steps_to_epochs
+    from apr_small.course.experiments import seed_name, steps_to_epochs
 
     assert steps_to_epochs(1200, 4800, 32) == 8          # 150 steps per epoch
     assert steps_to_epochs(1000, 4800, 32) == 7          # rounded up: at least 1000 steps
@@ -91,7 +88,7 @@ def test_evaluate_novel_records_the_novel_split_of_a_trained_run(tmp_path, monke
     monkeypatch.setenv("APR_BUDGET", "smoke")
     monkeypatch.setenv("APR_RESULTS_DIR", str(tmp_path / "results"))
     monkeypatch.setenv("APR_SMALL_HOME", str(tmp_path / "home"))
-    from apr_small import experiments, results
+    from apr_small.course import experiments, results
     from apr_small.evaluate import evaluate
     from apr_small.models import build_model
 

@@ -15,7 +15,7 @@ import pytest
 
 import _mini_book
 from apr_small import exercises
-from apr_small.student import book_chapters, grading
+from apr_small.booktools.student import book_chapters, grading
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -1,8 +1,8 @@
-"""apr_small.html_check finds TeX that escaped the maths in built HTML (tiny fixtures)."""
+"""apr_small.booktools.html_check finds TeX that escaped the maths in built HTML (tiny fixtures)."""
 
 import pytest
 
-from apr_small.html_check import check_tree, find_tex_leaks, main
+from apr_small.booktools.html_check import check_tree, find_tex_leaks, main
 
 # What Sphinx wrote for chapter 5's proof before the fix: a line of inline maths that
 # began with "+ \tfrac" became a list item.

@@ -42,8 +42,8 @@ def test_learns_a_fixed_batch():
 
 
 def test_bench_runs_and_saves(capsys):
-    from apr_small.bench import main
-    from apr_small.results import load_result
+    from apr_small.course.bench import main
+    from apr_small.course.results import load_result
 
     rows = main(["--models", "posenet", "--image-size", "32", "--repeats", "1", "--batch-size", "8"])
     assert rows[0]["params_tiny"] == count_parameters(build_model("posenet"))

@@ -1,4 +1,4 @@
-from apr_small.report import markdown_table
+from apr_small.course.report import markdown_table
 
 
 def test_markdown_table_formats_known_and_unknown_columns():
@@ -11,7 +11,7 @@ def test_markdown_table_formats_known_and_unknown_columns():
 
 import pytest
 
-from apr_small.report import aggregate, benchmark_table, error_cdf, pareto_front, provenance, versus
+from apr_small.course.report import aggregate, benchmark_table, error_cdf, pareto_front, provenance, versus
 
 
 def _agg(values):

@@ -7,10 +7,12 @@ from pathlib import Path
 import pytest
 import torch
 
-from apr_small import config, experiments, run_chapter, runspec
-from apr_small.evaluate import record_run
+from apr_small import config, runspec
+from apr_small.course import experiments
+from apr_small.booktools import run_chapter
+from apr_small.course.results import record_run
 from apr_small.geometry import rotation_error_deg, translation_error
-from apr_small.results import load_result, save_result
+from apr_small.course.results import load_result, save_result
 
 
 def test_empty_environment_variables_mean_the_defaults(tmp_path, monkeypatch):
@@ -85,7 +87,7 @@ def test_parallel_execution_summary_reaches_the_build_report(tmp_path):
     report's sentence states; without one, the sentence says so instead of inventing numbers."""
     import json
 
-    from apr_small.sphinx_runs import execution_sentence
+    from apr_small.booktools.sphinx.runs import execution_sentence
 
     path = tmp_path / run_chapter.EXECUTION_SUMMARY
     run_chapter.write_summary(path, {Path("chapters/01_a.md"): 10.04, Path("chapters/50_b.md"): 5.0}, 12.34, 2,

@@ -16,7 +16,8 @@ from _fake_data import PoseColourDataset
 from apr_small.data import Augment
 from apr_small.losses import HomoscedasticLoss
 from apr_small.models import build_model
-from apr_small.results import atomic_write, atomic_write_text, save_result
+from apr_small.io import atomic_write, atomic_write_text
+from apr_small.course.results import save_result
 from apr_small.train import (CHECKPOINT_NAME, CheckpointError, TrainingDiverged, fit, load_checkpoint,
                              save_checkpoint)
 
@@ -263,7 +264,7 @@ def test_read_only_checkpoint_dir_fails_before_training(train, tmp_path):
 
 _KILLED_WRITER = """
 import os, signal, sys
-from apr_small.results import atomic_write
+from apr_small.io import atomic_write
 
 def write(f):
     f.write(b"x" * 100_000)

@@ -1,11 +1,11 @@
-"""The matching rules of apr_small.sphinx_apilinks: which code mentions link to which API anchor."""
+"""The matching rules of apr_small.booktools.sphinx.apilinks: which code mentions link to which API anchor."""
 
 import types
 
 import pytest
 
-from apr_small.sphinx_apilinks import (_keep_api_stubs, documented_names, imported_names, mention_name,
-                                       mention_target)
+from apr_small.booktools.sphinx.apilinks import (_keep_api_stubs, documented_names, imported_names,
+                                                 mention_name, mention_target)
 
 OBJECTS = {
     "apr_small.train": "module",
@@ -13,8 +13,8 @@ OBJECTS = {
     "apr_small.train.evaluate": "function",
     "apr_small.evaluate": "module",
     "apr_small.evaluate.evaluate": "function",
-    "apr_small.experiments": "module",
-    "apr_small.experiments.standard_fit": "function",
+    "apr_small.course.experiments": "module",
+    "apr_small.course.experiments.standard_fit": "function",
     "apr_small.data": "module",
     "apr_small.data.samplers": "module",
     "apr_small.data.samplers.evaluate_centres": "function",
@@ -47,7 +47,7 @@ def test_mention_name_strips_the_call_and_rejects_non_names(text, name):
 @pytest.mark.parametrize("text, target", [
     # a fully qualified name, a dotted suffix that starts after a dot, a bare unique name
     ("apr_small.data.samplers.evaluate_centres", "apr_small.data.samplers.evaluate_centres"),
-    ("experiments.standard_fit()", "apr_small.experiments.standard_fit"),
+    ("experiments.standard_fit()", "apr_small.course.experiments.standard_fit"),
     ("fit", "apr_small.train.fit"),
     ("data.samplers.ViewGroupDataset", "apr_small.data.samplers.ViewGroupDataset"),
     ("ViewGroupDataset.set_epoch(3)", "apr_small.data.samplers.ViewGroupDataset.set_epoch"),
@@ -75,11 +75,11 @@ def test_mention_target(text, target):
 
 def test_imported_names_resolve_aliases_and_disambiguate():
     imported = {"G": "apr_small.train", "VARIANTS": "apr_small.models.canet.VARIANTS",
-                "P": "apr_small.plotting", "standard_fit": "", "experiments": "apr_small.experiments"}
+                "P": "apr_small.plotting", "camera": "apr_small.camera", "standard_fit": "", "experiments": "apr_small.course.experiments"}
     assert mention_target("G.fit(model)", NAMES, MODULES, imported) == "apr_small.train.fit"
     assert mention_target("G", NAMES, MODULES, imported) is None  # bare: never a module
     assert mention_target("experiments.standard_fit()", NAMES, MODULES, imported) == \
-        "apr_small.experiments.standard_fit"
+        "apr_small.course.experiments.standard_fit"
     assert mention_target("standard_fit()", NAMES, MODULES, imported) is None  # the page's own function
     # a page variable called like a subpackage does not hide a dotted mention of the package
     assert mention_target("data.samplers.evaluate_centres", NAMES, MODULES, {"data": ""}) == \
@@ -94,13 +94,14 @@ def test_imported_names_reads_import_statements():
         "%matplotlib inline\n"
         "import numpy as np\n"
         "import apr_small.geometry as G\n"
-        "from apr_small import experiments, plotting as P\n"
+        "from apr_small import camera, plotting as P\n"
+        "from apr_small.course import experiments\n"
         "from apr_small.models.transformer import (MultiHeadSelfAttention,\n"
         "                                          encoder_layer_parameters)\n"
         "from torch import nn\n"
         "import apr_small.config\n"
         "def aggregate(messages, att, adj):\n"
-        "    from apr_small.report import aggregate\n"
+        "    from apr_small.course.report import aggregate\n"
         "    return aggregate(messages)\n"
         "history = fit(model)\n"
         "from apr_small.train import fit\n"
@@ -109,7 +110,7 @@ def test_imported_names_reads_import_statements():
         "np": "", "nn": "", "apr_small": "apr_small", "aggregate": "", "history": "",
         "fit": "apr_small.train.fit",  # bound last by the import
         "G": "apr_small.geometry",
-        "experiments": "apr_small.experiments",
+        "experiments": "apr_small.course.experiments",
         "P": "apr_small.plotting",
         "MultiHeadSelfAttention": "apr_small.models.transformer.MultiHeadSelfAttention",
         "encoder_layer_parameters": "apr_small.models.transformer.encoder_layer_parameters",

@@ -10,8 +10,9 @@ import pytest
 import yaml
 
 import _mini_book
-from apr_small import exercises, student
-from apr_small.student.plain import References, plain_markdown
+from apr_small import exercises
+from apr_small.booktools import student
+from apr_small.booktools.student.plain import References, plain_markdown
 
 ROOT = Path(__file__).resolve().parents[1]
 

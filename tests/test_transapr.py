@@ -347,7 +347,7 @@ def test_a_few_training_steps_reduce_the_sequence_loss():
 
 
 def test_bench_feeds_frames_per_sample():
-    from apr_small.bench import _example, bench_model
+    from apr_small.course.bench import _example, bench_model
     m = build_model("transapr", "tiny")
     assert _example(m, 2, 32).shape == (2, 3, 3, 32, 32)
     row = bench_model("transapr", image_size=32, batch_size=2, repeats=1, paper=False)

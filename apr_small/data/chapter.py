@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-import os
+from pathlib import Path
 
+from ..config import REAL_DATASETS, real_root
 from ..scenes import list_scenes
 from .real import CambridgeLandmarks, SevenScenes
 from .synthetic import SyntheticScene
@@ -30,9 +31,20 @@ def load_scene_for_chapter(name: str, split: str, image_size=64, **kw):
     """
     if name not in REAL_SCENE_MAP:
         raise ValueError(f"unknown scene {name!r}; known scenes: {', '.join(list_scenes())}")
-    env, real = REAL_SCENE_MAP[name]
-    root = os.environ.get(env)
-    if root:
+    real = real_scene(name)
+    if real is not None:
+        env, root, scene = real
         cls = SevenScenes if env == "APR_SEVEN_SCENES" else CambridgeLandmarks
-        return cls(root, real, split, image_size=image_size, augment=kw.get("augment"))
+        return cls(root, scene, split, image_size=image_size, augment=kw.get("augment"))
     return SyntheticScene(name, split, image_size=image_size, **kw)
+
+
+def real_scene(name: str) -> tuple[str, Path, str] | None:
+    """``(environment variable, root, real scene)`` when a real copy replaces the synthetic
+    scene ``name`` (:data:`REAL_SCENE_MAP`, :func:`apr_small.config.real_root`), else None."""
+    env, real = REAL_SCENE_MAP.get(name, (None, None))
+    if env is None:
+        return None
+    dataset = next(k for k, v in REAL_DATASETS.items() if v == env)
+    root = real_root(dataset)
+    return None if root is None else (env, root, real)

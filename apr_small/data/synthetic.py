@@ -15,7 +15,7 @@ from ..camera import intrinsics
 from ..config import home_dir
 from ..geometry import matrix_to_quat, quat_normalize
 from ..render import RENDERER_VERSION
-from ..results import atomic_write, atomic_write_text, file_lock
+from ..io import atomic_write, atomic_write_text, file_lock
 from ..scenes import get_scene
 from .formats import _hw
 

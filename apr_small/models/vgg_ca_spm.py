@@ -179,7 +179,7 @@ def vgg_ca_spm_loss(beta: float):
 
     Returns ``loss(pred, target) -> scalar`` (batch mean; :func:`apr_small.losses.posenet_loss`
     with ``beta`` bound). A :func:`functools.partial`, so the run cache of
-    :mod:`apr_small.experiments` sees ``beta`` in its key.
+    :mod:`apr_small.course.experiments` sees ``beta`` in its key.
     """
     beta = float(beta)
     if not beta > 0:

@@ -38,7 +38,7 @@ GLUE_PLACEHOLDER = "[{name}]"
 class References:
     """Everything a chapter's roles can point to, across the book's chapters.
 
-    ``chapters`` maps a chapter stem to its :class:`~apr_small.student.chapter.Chapter`;
+    ``chapters`` maps a chapter stem to its :class:`~apr_small.booktools.student.chapter.Chapter`;
     ``current`` is the stem being converted (links to it stay in the notebook);
     ``citations`` maps a BibTeX key to ``(authors, year)``; ``glue`` maps a glue name to its
     text/plain value, or is ``None`` when the notebook was not executed.

@@ -1,6 +1,6 @@
 """``python -m apr_small.train``: train one model on one scene from the command line.
 
-The command runs the book's standard experiment (:mod:`apr_small.experiments`) on a
+The command runs the book's standard experiment (:mod:`apr_small.course.experiments`) on a
 synthetic scene or on a local copy of 7-Scenes or Cambridge Landmarks, on the CPU or a
 GPU, in one process or data-parallel under ``torchrun``::
 
@@ -13,12 +13,12 @@ It writes ``<out>/<run>.json`` (the :func:`apr_small.evaluate.evaluate` metrics 
 test split, the arguments, the training seconds, the history) and the checkpoints
 ``<out>/checkpoints/<run>/last.pt`` of :func:`apr_small.train.fit`.
 
-The protocol is the chapters' (our choices, stated in :mod:`apr_small.experiments`):
-:func:`~apr_small.experiments.standard_fit` (Adam, :data:`~apr_small.experiments.STANDARD_FIT`'s
+The protocol is the chapters' (our choices, stated in :mod:`apr_small.course.experiments`):
+:func:`~apr_small.course.experiments.standard_fit` (Adam, :data:`~apr_small.course.experiments.STANDARD_FIT`'s
 learning rate and batch, cosine decay, colour jitter) for
-:func:`~apr_small.experiments.standard_steps` optimisation steps exactly (the last epoch
+:func:`~apr_small.course.experiments.standard_steps` optimisation steps exactly (the last epoch
 cut short, the cosine decaying per step), the last model evaluated. With the defaults, ``--model posenet --scene office``
-trains exactly the run of :func:`apr_small.experiments.baseline` and gives the same
+trains exactly the run of :func:`apr_small.course.experiments.baseline` and gives the same
 numbers. Sequence and multi-view models are trained as chapters 11 and 12 train them
 (:data:`SEQUENCE_PROTOCOL`, :data:`VIEW_PROTOCOL`).
 
@@ -81,12 +81,12 @@ def _number(kind, minimum, strict: bool = False):
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``python -m apr_small.train`` (its ``--help`` lists every default)."""
     from .experiments import STANDARD_FIT, default_image_size, standard_steps
-    from .models import list_models
+    from ..models import list_models
 
     p = _Parser(prog="python -m apr_small.train",
                 description="Train one pose regressor on one scene with the book's protocol, evaluate it on the "
                             "test split, and write DIR/<run>.json. Under torchrun the same job runs data-parallel.",
-                epilog="Defaults marked (protocol) are those of apr_small.experiments, the runs every chapter "
+                epilog="Defaults marked (protocol) are those of apr_small.course.experiments, the runs every chapter "
                        "trains; (budget) values follow APR_BUDGET or --budget (smoke / book / full). Exit "
                        "status: 0 done, 2 bad input (nothing written), 1 training diverged, 130 interrupted "
                        "(continue with --resume).")
@@ -136,7 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _per_budget(fn) -> str:
     """``"smoke A, book B, full C"``: what ``fn()`` returns under each budget (for ``--help``)."""
-    from .config import BUDGETS
+    from ..config import BUDGETS
 
     saved, parts = os.environ.get("APR_BUDGET"), []
     try:
@@ -164,7 +164,7 @@ def _sequence_batch(n: int, round_: bool = True) -> int:
 
 
 def _real_scene(kind: str, root: Path, scene: str, image_size: int):
-    from .data import CambridgeLandmarks, SevenScenes
+    from ..data import CambridgeLandmarks, SevenScenes
 
     cls, known = (SevenScenes, SEVEN_SCENES) if kind == "7-Scenes" else (CambridgeLandmarks, CAMBRIDGE)
     if not root.is_dir():
@@ -186,9 +186,9 @@ def _scene_splits(args, image_size: int):
         return _real_scene("7-Scenes", args.seven_scenes, args.scene, image_size)
     if args.cambridge is not None:
         return _real_scene("Cambridge", args.cambridge, args.scene, image_size)
-    from .data import SyntheticScene
+    from ..data import SyntheticScene
     from .experiments import _split_kw  # the splits of experiments.scene_data, without its real-data switch
-    from .scenes import list_scenes
+    from ..scenes import list_scenes
 
     if args.scene not in list_scenes():
         raise CliError(f"unknown scene {args.scene!r}; synthetic scenes: {', '.join(list_scenes())} "
@@ -201,14 +201,14 @@ def _task(model, train, test, seed: int) -> dict:
     """What a model family trains and is tested on, as its chapter does: the training samples,
     ``val`` (what fit validates on), ``test`` and ``evaluate(model, test, input_fn=...)`` (the
     metrics recorded), the loss and the protocol's batch."""
-    from .evaluate import evaluate
+    from ..evaluate import evaluate
     from .experiments import STANDARD_FIT
-    from .losses import HomoscedasticLoss
+    from ..losses import HomoscedasticLoss
 
     name = type(model).__name__
     if name == "TransAPR":  # chapter 11: every test frame scored once, as the centre of its window
-        from .data.samplers import CentredWindows, evaluate_centres
-        from .models.transapr import transapr_loss
+        from ..data.samplers import CentredWindows, evaluate_centres
+        from ..models.transapr import transapr_loss
 
         T, skip = SEQUENCE_PROTOCOL["T"], SEQUENCE_PROTOCOL["skip"]
         return {"train": CentredWindows(train, T, skip, every=SEQUENCE_PROTOCOL["every"]),
@@ -216,8 +216,8 @@ def _task(model, train, test, seed: int) -> dict:
                 "evaluate": functools.partial(evaluate_centres, T=T, skip=skip), "batch": _sequence_batch(T),
                 "sample": f"centred windows of {T} frames, {skip} apart (chapter 11)"}
     if name == "MVGNN":  # chapter 12: every test frame in exactly one group of views
-        from .data.samplers import ViewGroupDataset
-        from .models.mvgnn import MVGNNLoss
+        from ..data.samplers import ViewGroupDataset
+        from ..models.mvgnn import MVGNNLoss
 
         n = model.frames_per_sample
         test_views = ViewGroupDataset(test, n_views=n, seed=0, **VIEW_PROTOCOL)
@@ -232,7 +232,7 @@ def _task(model, train, test, seed: int) -> dict:
 
 
 def _check_out(out: Path) -> None:
-    from .train import probe_writable
+    from ..train import probe_writable
 
     try:
         probe_writable(out)
@@ -252,7 +252,8 @@ def _check_existing(json_path: Path, ckpt: Path, resume: bool) -> None:
 
 
 def _record(path: Path, record: dict) -> None:
-    from .results import _jsonable, atomic_write_text
+    from .results import _jsonable
+    from ..io import atomic_write_text
 
     atomic_write_text(path, json.dumps(_jsonable(record), indent=1, sort_keys=True, allow_nan=False) + "\n")
 
@@ -342,11 +343,11 @@ def _main(argv, rank: int, world: int) -> int:
 
     import torch
 
-    from .config import budget, seed_everything
+    from ..config import budget, seed_everything
     from .experiments import _steps_per_epoch, code_version, default_image_size, standard_fit, standard_steps
     from .experiments import steps_to_epochs
-    from .models import build_model, list_models
-    from .train import CheckpointError, TrainingDiverged, fit
+    from ..models import build_model, list_models
+    from ..train import CheckpointError, TrainingDiverged, fit
 
     if args.model not in list_models():
         raise CliError(f"unknown model {args.model!r}; models: {', '.join(list_models())}")

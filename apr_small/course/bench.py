@@ -1,6 +1,6 @@
 """Benchmark of every registered model: parameters, training speed and inference latency.
 
-``python -m apr_small.bench [--image-size 64] [--models posenet ...] [--batch-size 32]``
+``python -m apr_small.course.bench [--image-size 64] [--models posenet ...] [--batch-size 32]``
 
 For each model of :func:`apr_small.models.list_models`: parameter counts of the tiny
 and the paper size, training throughput of the tiny model (images/s, forward +
@@ -24,8 +24,8 @@ import time
 
 import torch
 
-from .losses import HomoscedasticLoss
-from .models import build_model, count_parameters, list_models
+from ..losses import HomoscedasticLoss
+from ..models import build_model, count_parameters, list_models
 from .results import save_result
 
 __all__ = ["bench_model", "run_bench", "main"]
@@ -119,7 +119,7 @@ def format_table(rows: list[dict], batch_size: int = 32) -> str:
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
-    p = argparse.ArgumentParser(prog="python -m apr_small.bench", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m apr_small.course.bench", description=__doc__.splitlines()[0])
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--models", nargs="*", default=None)

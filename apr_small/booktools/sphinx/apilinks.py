@@ -10,7 +10,7 @@ a link to that object's anchor, e.g. ``apr_small.data.samplers.evaluate_centres`
 * a name that the page's code cells import from ``apr_small`` means what they import
   (``G.quat_mul`` after ``from apr_small import geometry as G``);
 * it names an object when it equals a documented fully qualified name or is a suffix of one
-  that starts after a dot (``standard_fit`` matches ``apr_small.experiments.standard_fit``);
+  that starts after a dot (``standard_fit`` matches ``apr_small.course.experiments.standard_fit``);
   a name a package re-exports (``apr_small.data.SyntheticScene``) is an alias of the object;
 * all matches must be the same object, otherwise (``render``: a module and a method) the
   mention stays plain text, as does a name that matches nothing;
@@ -91,7 +91,7 @@ def imported_names(source: str) -> dict[str, str]:
     ``from apr_small.config import budget`` gives ``{"budget": "apr_small.config.budget"}``.
     A name that ``source`` defines at top level (``def aggregate``, ``class Net``, ``x = ...``)
     or imports from elsewhere maps to ``""``: it is the page's own, not the package's (an exercise's ``aggregate`` is not
-    :func:`apr_small.report.aggregate`). Lines that are not Python (IPython ``%`` magics,
+    :func:`apr_small.course.report.aggregate`). Lines that are not Python (IPython ``%`` magics,
     ``!`` shell) are ignored.
     """
     try:

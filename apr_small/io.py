@@ -1,20 +1,13 @@
-"""Recording and reading the JSON result of every training or evaluation run.
+"""Files that are never half-written, and locks that a crash cannot leave behind.
 
-Each run in a chapter is saved as ``<results_dir>/<name>.json`` so that later
-chapters (comparisons, benchmarks) read measured numbers rather than typed ones.
-A non-finite number (NaN, +-inf) is saved as JSON ``null``: JSON has no NaN, Python's
-``json`` would write the non-standard token ``NaN`` that other readers reject, and a
-string ``"nan"`` would read back as text that compares and sorts silently wrong, whereas
-``None`` fails loudly in arithmetic.
-
-Every file (results, checkpoints, scene caches) is written by :func:`atomic_write`.
+:func:`atomic_write` writes results, checkpoints and scene caches alike: a reader sees the
+old file or the new one, never a mixture. :func:`file_lock` lets chapters executed in
+parallel wait for each other's scene or training run instead of doing it twice.
 """
 
 from __future__ import annotations
 
 import hashlib
-import json
-import math
 import os
 import re
 import socket
@@ -24,28 +17,12 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, BinaryIO, Callable, Iterator
 
-from .config import budget, results_dir
+__all__ = ["atomic_write", "atomic_write_text", "file_lock", "remove_stale_temporaries", "STALE_TMP_AGE_S"]
 
-_NAME = re.compile(r"^[A-Za-z0-9_.\-]+$")
 #: a temporary file of :func:`atomic_write` untouched for this long is stale, whoever wrote it
 STALE_TMP_AGE_S = 3600.0
 _HOST = hashlib.sha256(socket.gethostname().encode()).hexdigest()[:8]
 _TMP_MIDDLE = re.compile(r"^(?P<host>[0-9a-f]{8})-(?P<pid>[0-9]+)\.[A-Za-z0-9_]+$")
-
-
-def _jsonable(value: Any) -> Any:
-    """Convert tensors / numpy values / paths to plain JSON types."""
-    if hasattr(value, "tolist"):
-        value = value.tolist()
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, Path):
-        return str(value)
-    if isinstance(value, float) and not math.isfinite(value):
-        return None  # JSON has no NaN (see the module docstring)
-    return value
 
 
 def _umask() -> int:
@@ -139,7 +116,7 @@ def atomic_write(path: Path, write: Callable[[BinaryIO], Any]) -> Path:
 def file_lock(path: Path) -> Iterator[Path]:
     """Hold an exclusive lock on ``path`` (created if missing) while the block runs.
 
-    Chapters executed in parallel (``python -m apr_small.run_chapter --jobs 2``) may ask for
+    Chapters executed in parallel (``python -m apr_small.booktools.run_chapter --jobs 2``) may ask for
     the same scene or the same training run at once; the lock makes the second one wait and
     then find the first one's result in the cache instead of rendering or training it again.
     The lock is ``fcntl.flock``: the operating system releases it when the holder exits,
@@ -164,35 +141,3 @@ def file_lock(path: Path) -> Iterator[Path]:
 def atomic_write_text(path: Path, text: str) -> None:
     """Write ``text`` (UTF-8) to ``path`` atomically (:func:`atomic_write`)."""
     atomic_write(path, lambda f: f.write(text.encode("utf-8")))
-
-
-def result_path(name: str) -> Path:
-    if not _NAME.match(name):
-        raise ValueError(f"run name {name!r} may only use letters, digits, '_', '-', '.'")
-    return results_dir() / f"{name}.json"
-
-
-def save_result(name: str, metrics: dict, config: dict | None = None) -> Path:
-    """Save ``{"name", "budget", "metrics", "config"}`` as ``<results_dir>/<name>.json``.
-
-    Tensors and arrays become lists; NaN and +-inf become ``null`` (module docstring)."""
-    record = {"name": name, "budget": budget(), "metrics": metrics, "config": config or {}}
-    path = result_path(name)
-    atomic_write_text(path, json.dumps(_jsonable(record), indent=2, sort_keys=True, allow_nan=False))
-    return path
-
-
-def load_result(name: str) -> dict:
-    """Load a saved run; a missing run raises ``FileNotFoundError`` naming the chapter to build."""
-    path = result_path(name)
-    if not path.exists():
-        raise FileNotFoundError(
-            f"no result {name!r} at {path}; execute the chapter that trains it first "
-            f"(results are written under $APR_RESULTS_DIR={results_dir()})"
-        )
-    return json.loads(path.read_text())
-
-
-def list_results(prefix: str = "") -> list[str]:
-    """Names of the saved runs that start with ``prefix``, sorted."""
-    return sorted(p.stem for p in results_dir().glob(f"{prefix}*.json"))

@@ -7,10 +7,10 @@ across the whole book ("Exercise 45"). This extension renumbers them per page af
 Sphinx has assigned its numbers: on a chapter page ``chapters/NN_topic`` item k of each
 kind becomes ``NN.k``; on any other page it becomes ``k``. The chapter number is the
 file's ``NN`` prefix (DESIGN.md fixes it), so the book, the student notebooks
-(:mod:`apr_small.student`) and the checkers' messages (:mod:`apr_small.exercises`) use one
+(:mod:`apr_small.booktools.student`) and the checkers' messages (:mod:`apr_small.exercises`) use one
 numbering.
 
-Use: ``sphinx: extra_extensions: [apr_small.book_numbering]`` in ``_config.yml``.
+Use: ``sphinx: extra_extensions: [apr_small.booktools.numbering]`` in ``_config.yml``.
 """
 
 from __future__ import annotations

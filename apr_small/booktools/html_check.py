@@ -1,4 +1,4 @@
-"""Check the built HTML book for TeX that escaped the maths: ``python -m apr_small.html_check DIR``.
+"""Check the built HTML book for TeX that escaped the maths: ``python -m apr_small.booktools.html_check DIR``.
 
 The ``-W`` Sphinx build is silent when MyST reads part of an equation as text. The typical
 case: inside inline maths ``$...$`` that spans lines, a line that begins with ``+ \\frac``
@@ -129,7 +129,7 @@ def check_tree(root: str | Path) -> tuple[int, list[TexLeak]]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m apr_small.html_check", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m apr_small.booktools.html_check", description=__doc__.splitlines()[0])
     parser.add_argument("root", nargs="?", default="_build/html", help="the built HTML book (default: _build/html)")
     args = parser.parse_args(argv)
     n, leaks = check_tree(args.root)

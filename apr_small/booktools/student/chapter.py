@@ -5,7 +5,7 @@ sphinx-exercise: ``{exercise}`` with a ``{solution}`` (a written answer), or
 ``{exercise-start}`` ... ``{exercise-end}`` with a gated ``{solution-start}`` ...
 ``{solution-end}`` whose code cells are the reference solution. This module finds them,
 gives every exercise, labelled equation and theorem the number the book gives it
-(:mod:`apr_small.book_numbering`: ``8.4``), and removes the solutions.
+(:mod:`apr_small.booktools.numbering`: ``8.4``), and removes the solutions.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..book_numbering import chapter_number
+from ..numbering import chapter_number
 
 # a directive's opening fence: ```{name} argument  or  :::{name} argument
 DIRECTIVE = re.compile(r"^(?P<indent>[ \t]*)(?P<fence>`{3,}|:{3,})\{(?P<name>[\w:.-]+)\}[ \t]*(?P<arg>[^\n]*)$", re.M)
@@ -152,7 +152,7 @@ def _stub_cell(label: str):
     """The code cell that takes a gated solution's place: stubs and checker calls, or a placeholder."""
     import nbformat
 
-    from .. import exercises
+    from ... import exercises
 
     checkers = exercises.for_exercise(label)
     if checkers:

@@ -1,11 +1,11 @@
 """Build the student edition: notebooks, the solution-free HTML book, the nbgrader course.
 
-    python -m apr_small.student [--out _build/student] [--no-html] [--execute] [--nbgrader DIR]
+    python -m apr_small.booktools.student [--out _build/student] [--no-html] [--execute] [--nbgrader DIR]
 
 * ``<out>/notebooks/NN_topic.ipynb``: every chapter of ``_toc.yml`` without its solutions
-  (:func:`~apr_small.student.chapter.strip_solutions`: each code exercise gets a stub
+  (:func:`~apr_small.booktools.student.chapter.strip_solutions`: each code exercise gets a stub
   and its checker call), its MyST turned into Markdown that plain Jupyter renders
-  (:mod:`~apr_small.student.plain`: numbered exercise headings, equation numbers,
+  (:mod:`~apr_small.booktools.student.plain`: numbered exercise headings, equation numbers,
   citations, glued numbers).
 * HTML (unless ``--no-html``): the chapters are executed once (``APR_BUDGET``, default
   ``book``); the executed, solution-free chapters without the stub cells (which cannot
@@ -14,7 +14,7 @@
   then carry the same outputs: figures, and the glued numbers in the text.
   ``--no-html`` writes the notebooks alone, unexecuted, in seconds; ``--execute`` executes
   them anyway.
-* ``--nbgrader DIR``: the nbgrader course of :mod:`apr_small.student.grading`.
+* ``--nbgrader DIR``: the nbgrader course of :mod:`apr_small.booktools.student.grading`.
 
 Building the stripped chapters, rather than hiding solutions at render time, keeps the
 reference code out of the student HTML altogether.
@@ -23,13 +23,13 @@ reference code out of the student HTML altogether.
 from __future__ import annotations
 
 import argparse
-import os
 import re
 import shutil
 import subprocess
 import sys
 from pathlib import Path
 
+from ...config import budget, child_env
 from ..run_chapter import toc_chapters
 from .chapter import Chapter, is_stub, scan, strip_solutions
 from .plain import References, citations_from_bibtex, plain_markdown
@@ -103,11 +103,13 @@ def student_notebook(nb, chapters: dict[str, Chapter], stem: str, citations: dic
 
 
 def execute_notebook(nb, cwd: Path, timeout: int = 900):
-    """Execute ``nb`` in place with the ``python3`` kernel in folder ``cwd``; raises on a cell error."""
+    """Execute ``nb`` in place with the ``python3`` kernel in folder ``cwd``, at the active budget
+    (:func:`apr_small.config.budget`, passed to the kernel); raises on a cell error."""
     from nbclient import NotebookClient
 
     NotebookClient(nb, timeout=timeout, kernel_name="python3",
-                   resources={"metadata": {"path": str(Path(cwd).resolve())}}).execute()
+                   resources={"metadata": {"path": str(Path(cwd).resolve())}}).execute(
+        env=child_env(APR_BUDGET=budget()))
     return nb
 
 
@@ -119,7 +121,7 @@ def stripped_chapters(root: Path, execute: bool = False, timeout: int = 900) -> 
     for md in toc_chapters(root):
         nb = strip_solutions(jupytext.read(md))
         if execute:
-            print(f"executing {md.name} (APR_BUDGET={os.environ.get('APR_BUDGET', 'book')})", flush=True)
+            print(f"executing {md.name} (APR_BUDGET={budget()})", flush=True)
             execute_notebook(nb, md.parent, timeout)
         out[md.stem] = nb
     return out
@@ -241,10 +243,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="also write the nbgrader course (source/ and release/) into DIR")
     args = parser.parse_args(argv)
     root, out = args.root.resolve(), args.out.resolve()
-    budget = os.environ.setdefault("APR_BUDGET", "book")
+    budget_name = budget()
     execute = args.execute or not args.no_html
     stripped = stripped_chapters(root, execute=execute)
-    for path in write_student_notebooks(root, out / "notebooks", stripped, executed=execute, budget=budget):
+    for path in write_student_notebooks(root, out / "notebooks", stripped, executed=execute, budget=budget_name):
         print(f"wrote {path}")
     if args.nbgrader:
         from .grading import generate_assignments, write_course
@@ -257,6 +259,6 @@ def main(argv: list[str] | None = None) -> int:
         src = write_student_sources(root, out / "src", stripped, executed=True)
         jb = Path(sys.executable).with_name("jupyter-book")
         cmd = [str(jb), "build", str(src), "--path-output", str(out), "-W", "-n", "--keep-going"]
-        subprocess.run(cmd, check=True)
+        subprocess.run(cmd, check=True, env=child_env(APR_BUDGET=budget_name))
         print(f"student HTML: {out / '_build' / 'html' / 'index.html'}")
     return 0

@@ -1,7 +1,7 @@
 """Sphinx extension: the ``{apr-runs-table}`` directive of the build report.
 
 It lists, per chapter, the training runs that this build recorded (``$APR_RESULTS_DIR``,
-the JSON of :func:`apr_small.experiments.train_and_evaluate`): how many were trained, how
+the JSON of :func:`apr_small.course.experiments.train_and_evaluate`): how many were trained, how
 many were served from the run cache, their optimisation steps and training seconds. The
 table is filled in after every document has been read (``doctree-resolved``), that is
 after every chapter has executed, so it describes this build, whatever the page order.
@@ -27,9 +27,9 @@ class RunsTable(SphinxDirective):
 
 def collect_runs() -> dict:
     """``{chapter: {"trained": n, "cached": n, "steps": total, "seconds": total, "runs": [names]}}``."""
-    from . import results
-    from .config import budget
-    from .experiments import code_version
+    from ...course import results
+    from ...config import budget
+    from ...course.experiments import code_version
 
     out: dict = {}
 
@@ -122,7 +122,7 @@ def _fill_execution(app, doctree, docname):
     import json
     from pathlib import Path
 
-    from .run_chapter import EXECUTION_SUMMARY
+    from ..run_chapter import EXECUTION_SUMMARY
 
     for node in list(doctree.findall(execution_node)):
         path = Path(app.srcdir) / "_build" / "executed" / EXECUTION_SUMMARY

@@ -1,7 +1,7 @@
 """Execute chapters as notebooks outside the book build and report how long each took.
 
-    python -m apr_small.run_chapter chapters/01_rotations.md [more.md ...] [--budget smoke|book|full]
-    python -m apr_small.run_chapter --all --jobs 2 --jupyter-cache _build/.jupyter_cache
+    python -m apr_small.booktools.run_chapter chapters/01_rotations.md [more.md ...] [--budget smoke|book|full]
+    python -m apr_small.booktools.run_chapter --all --jobs 2 --jupyter-cache _build/.jupyter_cache
 
 Each chapter is read, executed with nbclient in its own folder, and the executed notebook
 is written to ``_build/executed/<name>.ipynb``.
@@ -11,7 +11,7 @@ is written to ``_build/executed/<name>.ipynb``.
 a batch-32 step takes 30 ms on two threads and 35 ms on one, measured on the 2-core build
 machine), so two chapters side by side get through about 1.3-1.7 times as much work in the
 same time. Chapters that share a scene or a training run wait for each other through the
-caches' file locks (:func:`apr_small.results.file_lock`). The chapters of the
+caches' file locks (:func:`apr_small.io.file_lock`). The chapters of the
 ``Benchmarks`` part read every other chapter's runs and time the models, so they run last,
 alone, with the default number of threads. The others start in reverse book order: the
 later chapters train the most, so starting them first leaves the short early chapters to
@@ -31,7 +31,7 @@ import sys
 import time
 from pathlib import Path
 
-from .config import BUDGETS, budget
+from ..config import BUDGETS, budget, child_env
 
 
 def toc_files(root: Path) -> list[str]:
@@ -97,10 +97,11 @@ def _book_root(path: Path) -> Path:
     return Path(path).resolve().parent
 
 
-def execute(path: Path, out_dir: Path, timeout: int = 900, nb=None) -> float:
+def execute(path: Path, out_dir: Path, timeout: int = 900, nb=None, env: dict | None = None) -> float:
     """Execute one MyST notebook; return the wall time in seconds (raises on any cell error).
 
-    ``nb``: the notebook already read (:func:`read_chapter`); executed in place.
+    ``nb``: the notebook already read (:func:`read_chapter`); executed in place. ``env``: the
+    kernel's environment (default :func:`chapter_env` at the active budget).
     """
     import jupytext
     import nbformat
@@ -114,11 +115,19 @@ def execute(path: Path, out_dir: Path, timeout: int = 900, nb=None) -> float:
     start = time.perf_counter()
     # record_timing=False: no timing metadata in the cells, which the jupyter-cache key includes
     NotebookClient(nb, timeout=timeout, kernel_name="python3", record_timing=False,
-                   resources={"metadata": {"path": str(path.parent.resolve())}}).execute()
+                   resources={"metadata": {"path": str(path.parent.resolve())}}).execute(
+        env=env if env is not None else chapter_env(path, budget()))
     seconds = time.perf_counter() - start
     out_dir.mkdir(parents=True, exist_ok=True)
     nbformat.write(nb, out_dir / f"{path.stem}.ipynb")
     return seconds
+
+
+def chapter_env(path: Path, budget_name: str, threads: int | None = None) -> dict:
+    """The environment of a chapter's kernel: this one's, with ``APR_BUDGET``, ``APR_CHAPTER``
+    (the file's stem, recorded in each run the chapter trains: :func:`apr_small.config.chapter`)
+    and, for ``threads``, ``OMP_NUM_THREADS`` (unset when ``None``)."""
+    return child_env(APR_BUDGET=budget_name, APR_CHAPTER=Path(path).stem, OMP_NUM_THREADS=threads)
 
 
 def _execute_job(path: str, out_dir: str, budget_name: str, threads: int | None, for_cache: bool):
@@ -127,14 +136,9 @@ def _execute_job(path: str, out_dir: str, budget_name: str, threads: int | None,
 
     import nbformat
 
-    os.environ["APR_BUDGET"] = budget_name
-    if threads is not None:  # the kernel inherits this environment
-        os.environ["OMP_NUM_THREADS"] = str(threads)
-    else:
-        os.environ.pop("OMP_NUM_THREADS", None)
     try:
         nb = read_chapter(Path(path)) if for_cache else None   # None: execute reads it with jupytext
-        seconds = execute(Path(path), Path(out_dir), nb=nb)
+        seconds = execute(Path(path), Path(out_dir), nb=nb, env=chapter_env(Path(path), budget_name, threads))
         return path, seconds, nbformat.writes(nb) if for_cache else None, None
     except Exception:  # reported by the parent, which fails the whole run
         return path, 0.0, None, traceback.format_exc()
@@ -228,11 +232,10 @@ def main(argv: list[str] | None = None) -> int:
         chapters += [c for c in toc_chapters(Path(".")) if c not in chapters]
     if not chapters:
         parser.error("name the chapters to execute, or --all")
-    os.environ["APR_BUDGET"] = args.budget
     if args.jobs == 1 and args.jupyter_cache is None:
         total = 0.0
         for chapter in chapters:
-            seconds = execute(chapter, args.out)
+            seconds = execute(chapter, args.out, env=chapter_env(chapter, args.budget))
             total += seconds
             print(f"{chapter}: {seconds:.1f} s (APR_BUDGET={args.budget})", flush=True)
         print(f"total: {total:.1f} s")
@@ -260,7 +263,7 @@ def write_summary(path: Path, seconds: dict, wall: float, jobs: int, budget_name
     import json
     from datetime import datetime, timezone
 
-    from .results import atomic_write_text
+    from ..io import atomic_write_text
 
     atomic_write_text(Path(path), json.dumps({
         "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"), "budget": budget_name,

@@ -48,9 +48,9 @@ import torch
 import torch.nn as nn
 from torch.utils.data import DataLoader, Dataset
 
-from .config import by_budget
-from .results import atomic_write
-from .runspec import describe, spec_diff, spec_digest
+from ..config import by_budget
+from ..io import atomic_write
+from ..runspec import describe, spec_diff, spec_digest
 
 __all__ = ["History", "fit", "default_batch_size", "param_groups", "save_checkpoint", "load_checkpoint", "CHECKPOINT_NAME",
            "probe_writable",
@@ -178,7 +178,7 @@ def _set_rng_state(state: dict) -> None:
 
 
 def save_checkpoint(path: str | Path, state: dict) -> Path:
-    """Save the checkpoint ``state`` to ``path`` atomically (:func:`apr_small.results.atomic_write`).
+    """Save the checkpoint ``state`` to ``path`` atomically (:func:`apr_small.io.atomic_write`).
 
     File format (ours): one header line ``APR-SMALL-CHECKPOINT 2 sha256=<hex> bytes=<n>``
     followed by the ``n`` bytes of ``torch.save(state)``; :func:`load_checkpoint` checks
@@ -274,7 +274,7 @@ def _check_writable(folder: Path) -> None:
         probe_writable(folder)
     except OSError as err:
         raise type(err)(err.errno, f"fit: cannot write checkpoints into {folder} ({err.strerror or err}); "
-                        "pass another checkpoint_dir (runs of apr_small.experiments are kept under "
+                        "pass another checkpoint_dir (runs of apr_small.course.experiments are kept under "
                         "$APR_SMALL_HOME/runs)") from None
 
 
@@ -423,8 +423,8 @@ def fit(
     channels-last memory layout (measured about 1.3x faster training of the tiny models on
     this course's 2-core CPU; the numbers computed are those of the same convolutions).
     """
-    from .evaluate import pose_metrics, predict  # local import: evaluate imports nothing from here
-    from .losses import HomoscedasticLoss
+    from ..evaluate import pose_metrics, predict  # local import: evaluate imports nothing from here
+    from ..losses import HomoscedasticLoss
 
     batch_size = batch_size or default_batch_size()
     if max_steps is not None:
@@ -672,9 +672,3 @@ def _head_index(optimizer) -> int:
     return 0
 
 
-if __name__ == "__main__":  # python -m apr_small.train: the command line (the package's copy, not this __main__ one)
-    import sys
-
-    from apr_small.cli_train import main
-
-    sys.exit(main())

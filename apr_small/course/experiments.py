@@ -29,13 +29,14 @@ from typing import Any, Callable
 
 import torch.nn as nn
 
-from .config import by_budget, home_dir, seed_everything
-from .results import file_lock
-from .runspec import describe as _describe  # one description of a run, shared with train.fit
+from ..config import by_budget, home_dir, seed_everything
+from ..config import chapter as config_chapter
+from ..io import file_lock
+from ..runspec import describe as _describe  # one description of a run, shared with train.fit
 
 __all__ = ["code_version", "scene_data", "novel_data", "condition_data", "default_image_size", "train_and_evaluate", "RunResult",
            "STANDARD_FIT", "standard_steps", "standard_fit", "standard_run", "seed_runs", "seed_name", "baseline",
-           "baseline_seeds", "HEADLINE_SEEDS", "steps_to_epochs", "set_chapter", "evaluate_novel"]
+           "baseline_seeds", "HEADLINE_SEEDS", "steps_to_epochs", "evaluate_novel"]
 
 
 @functools.lru_cache(maxsize=1)
@@ -77,7 +78,7 @@ def scene_data(scene: str, image_size: int | None = None, **kw):
     the test split is always the protocol's, so runs with other training sets are tested
     on the same frames.
     """
-    from .data import load_scene_for_chapter
+    from ..data import load_scene_for_chapter
 
     size = image_size or default_image_size()
     train = load_scene_for_chapter(scene, "train", image_size=size, **_split_kw("train", kw))
@@ -91,13 +92,12 @@ def novel_data(scene: str, image_size: int | None = None, **kw):
     Synthetic scenes only (a real dataset has no such split): raises ``ValueError`` when
     ``APR_SEVEN_SCENES`` / ``APR_CAMBRIDGE`` replace the scene.
     """
-    from .data import REAL_SCENE_MAP, SyntheticScene
+    from ..data import SyntheticScene
+    from ..data.chapter import real_scene
 
-    import os
-
-    env = REAL_SCENE_MAP.get(scene, (None,))[0]
-    if env and os.environ.get(env):
-        raise ValueError(f"{scene!r} is read from ${env}: a real dataset has no novel-viewpoint split")
+    real = real_scene(scene)
+    if real is not None:
+        raise ValueError(f"{scene!r} is read from ${real[0]}: a real dataset has no novel-viewpoint split")
     size = image_size or default_image_size()
     return SyntheticScene(scene, "novel", image_size=size, **_split_kw("novel", kw))
 
@@ -112,7 +112,7 @@ def condition_data(scene: str, light: str | None = None, freeze_objects: bool = 
     ``freeze_objects`` (moving objects at rest); see :class:`apr_small.data.SyntheticScene`.
     Evaluation only: chapter 8 separates "the light differs" from "objects moved" with it.
     """
-    from .data import SyntheticScene
+    from ..data import SyntheticScene
 
     size = image_size or default_image_size()
     return SyntheticScene(scene, "test", image_size=size, light=light, freeze_objects=freeze_objects,
@@ -166,9 +166,9 @@ def train_and_evaluate(
     ``evaluate_fn(model, test_set) -> metrics`` replaces :func:`apr_small.evaluate.evaluate` (e.g.
     :func:`apr_small.data.samplers.evaluate_centres` for a sequence model); it is part of the run key.
     """
-    from .evaluate import evaluate
-    from .losses import HomoscedasticLoss
-    from .train import default_batch_size, fit
+    from ..evaluate import evaluate
+    from ..losses import HomoscedasticLoss
+    from ..train import default_batch_size, fit
 
     batch = fit_kwargs.get("batch_size") or default_batch_size()  # the batch fit will use
     if epochs is None:  # exactly `steps` steps: fit cuts the last epoch short
@@ -208,19 +208,17 @@ def train_and_evaluate(
     return RunResult(run_name, model, history, metrics, trained, from_cache, ckpt)
 
 
-_CHAPTER = {"name": None}
-
-
 def _record(run_name: str, key: str, metrics: dict, config: dict, history, from_cache: bool, trained: float) -> None:
     """Record a run; a run served from the cache keeps the record of the chapter that trained it.
 
-    The record names the chapter that trained the run (``chapter``, ``train_s``); a later
+    The record names the chapter that trained the run (``chapter``: :func:`apr_small.config.chapter`,
+    set by the book's chapter runner; ``train_s``); a later
     chapter that reuses the identical run (same ``key``) is appended to ``reused_by``.
     """
-    from .evaluate import record_run
+    from .results import record_run
     from .results import load_result, save_result
 
-    chapter = _CHAPTER["name"]
+    chapter = config_chapter()
     if from_cache:
         try:
             old = load_result(run_name)
@@ -245,19 +243,15 @@ def evaluate_novel(result: RunResult, scene: str, evaluate_fn: Callable | None =
     is passed to ``evaluate`` (e.g. RGB-D input). The record names the run it evaluated
     (``of_run``, ``of_key``), so chapter 50 can set it beside the run's test errors.
     """
-    from .evaluate import evaluate, record_run
+    from ..evaluate import evaluate
+    from .results import record_run
 
     novel = novel_data(scene, image_size=image_size)
     metrics = (evaluate(result.model, novel, input_fn=input_fn) if evaluate_fn is None
                else evaluate_fn(result.model, novel))
     record_run(f"{result.name}_novel", metrics, {"of_run": result.name, "split": "novel", "scene": scene,
-                                                 "chapter": _CHAPTER["name"], "code": code_version()})
+                                                 "chapter": config_chapter(), "code": code_version()})
     return metrics
-
-
-def set_chapter(name: str | None) -> None:
-    """Name the chapter whose runs follow (recorded in each run's JSON for the build report)."""
-    _CHAPTER["name"] = name
 
 
 def _steps_per_epoch(n: int, batch_size: int) -> int:
@@ -298,7 +292,7 @@ HEADLINE_SEEDS = (0, 1, 2)
 
 def standard_fit() -> dict:
     """:data:`STANDARD_FIT` plus the standard colour-jitter augmentation (a fresh dict)."""
-    from .data import ColourJitter
+    from ..data import ColourJitter
 
     return dict(STANDARD_FIT, augment=ColourJitter())
 
@@ -334,7 +328,7 @@ def baseline(scene: str, seed: int = 0, image_size: int | None = None) -> RunRes
     Every chapter that compares with PoseNet calls this, so the baseline is trained once
     per build (the run cache) and is the same model everywhere.
     """
-    from .models import build_model
+    from ..models import build_model
 
     return standard_run(seed_name(f"posenet_{scene}", seed), lambda: build_model("posenet", "tiny"), scene,
                         seed=seed, image_size=image_size)

@@ -1,7 +1,7 @@
 """Grading with nbgrader: the course's chapters as nbgrader assignments, autograded by the checkers.
 
-    python -m apr_small.student --nbgrader COURSE          # write COURSE/source, generate COURSE/release
-    python -m apr_small.student.grading COURSE ASSIGNMENT  # autograde COURSE/submitted, feedback, scores
+    python -m apr_small.booktools.student --nbgrader COURSE          # write COURSE/source, generate COURSE/release
+    python -m apr_small.booktools.student.grading COURSE ASSIGNMENT  # autograde COURSE/submitted, feedback, scores
 
 :func:`nbgrader_notebook` turns a chapter (the instructor version, with solutions) into an
 nbgrader *source* notebook:
@@ -15,7 +15,7 @@ nbgrader *source* notebook:
 * a written answer (a ``{solution}``, or the prose of a code exercise's solution) becomes
   a **manually graded answer cell** worth one point (released as "YOUR ANSWER HERE");
   an exercise's code without a checker becomes a manually graded code cell;
-* everything else is the student notebook of :mod:`apr_small.student.plain`.
+* everything else is the student notebook of :mod:`apr_small.booktools.student.plain`.
 
 No test is hidden: the checkers ship in ``apr_small``, so hiding their call would hide
 nothing a student cannot read. nbgrader's ``### BEGIN HIDDEN TESTS`` markers are there for
@@ -36,6 +36,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from ...config import child_env
 from .chapter import Chapter, PLACEHOLDER, _GATED_END, _GATED_START, _PLAIN_SOLUTION, directive_options
 from .plain import References, plain_markdown
 
@@ -45,12 +46,12 @@ POINTS_PER_ANSWER = 1
 CELL_TIMEOUT = 600         # seconds: a smoke-budget chapter cell takes far less
 NOTEBOOK_TIMEOUT = 1200    # seconds for one submission, all cells and the kernel start
 
-CONFIG = '''# nbgrader configuration of the apr_small course (written by `python -m apr_small.student --nbgrader`).
+CONFIG = '''# nbgrader configuration of the apr_small course (written by `python -m apr_small.booktools.student --nbgrader`).
 c = get_config()  # noqa: F821
 
 c.CourseDirectory.course_id = "{course_id}"
 # autograding executes student code: every cell gets at most this many seconds
-# (python -m apr_small.student.grading also limits each notebook and sets APR_BUDGET=smoke)
+# (python -m apr_small.booktools.student.grading also limits each notebook and sets APR_BUDGET=smoke)
 c.Execute.timeout = {cell_timeout}
 # `nbgrader zip_collect`: submissions downloaded from an LMS as STUDENT__NOTEBOOK.ipynb
 c.ZipCollectApp.collector_plugin = "nbgrader.plugins.FileNameCollectorPlugin"
@@ -101,7 +102,7 @@ def nbgrader_notebook(nb, chapters: dict[str, Chapter], stem: str, citations: di
     """The nbgrader source notebook of one chapter (``nb``: the instructor version, with solutions)."""
     import nbformat
 
-    from .. import exercises
+    from ... import exercises
 
     refs = References(chapters, stem, citations, glue)
     cells = []
@@ -208,7 +209,7 @@ def nbgrader(course: Path, *args: str, timeout: float | None = None, env: dict |
     Returns the exit status, or -9 after a timeout.
     """
     bin_dir = Path(sys.executable).parent  # nbgrader calls `alembic` from PATH: use this environment's
-    env = dict(os.environ if env is None else env)
+    env = child_env(env)
     env["PATH"] = os.pathsep.join([str(bin_dir), env.get("PATH", "")])
     proc = subprocess.Popen([str(bin_dir / "nbgrader"), *args], cwd=course, env=env, start_new_session=True)
     try:
@@ -240,7 +241,7 @@ def autograde(course: Path, assignment: str, students: list[str] | None = None,
     status = {}
     for s in students:
         # student runs record nothing in the book's results: each gets a folder of its own
-        env = dict(os.environ, APR_BUDGET=budget, APR_RESULTS_DIR=str(course.resolve() / "grading_results" / s))
+        env = child_env(APR_BUDGET=budget, APR_RESULTS_DIR=course.resolve() / "grading_results" / s)
         status[s] = nbgrader(course, "autograde", assignment, "--student", s, "--force", timeout=timeout, env=env)
     return status
 
@@ -260,7 +261,7 @@ def scores(course: Path, assignment: str) -> dict[str, dict]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="Autograde one assignment of an nbgrader course built by "
-                                                 "python -m apr_small.student --nbgrader")
+                                                 "python -m apr_small.booktools.student --nbgrader")
     parser.add_argument("course", type=Path)
     parser.add_argument("assignment")
     parser.add_argument("--student", action="append", help="only these students (repeatable)")

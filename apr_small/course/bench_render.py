@@ -1,6 +1,6 @@
 """Renderer benchmark: frames per second at 64x64 and seconds to render a default dataset.
 
-    python -m apr_small.bench_render [--scene office] [--frames 512] [--repeats 3]
+    python -m apr_small.course.bench_render [--scene office] [--frames 512] [--repeats 3]
 
 Prints the numbers and saves them with ``save_result("render_benchmark", ...)``. The
 targets are 300 frames/s at 64x64 and a default one-scene dataset (train + test) in
@@ -22,10 +22,10 @@ TARGET_DATASET_S = 20.0
 def benchmark(scene: str = "office", frames: int = 512, repeats: int = 3, size: int = 64,
               dataset: bool = True, save: bool = True) -> dict:
     """Measure the renderer; return ``{"fps_64", "dataset_s", ...}`` (best of ``repeats``)."""
-    from .config import home_dir
-    from .data import SyntheticScene
+    from ..config import home_dir
+    from ..data import SyntheticScene
     from .results import save_result
-    from .scenes import get_scene
+    from ..scenes import get_scene
 
     sc = get_scene(scene)
     K = torch.tensor([[585 / 640 * size, 0, size / 2], [0, 585 / 640 * size, size / 2], [0, 0, 1.0]])
