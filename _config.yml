@@ -63,6 +63,8 @@ sphinx:
     # book/_templates/autosummary/module.rst; apr_small.booktools.sphinx.apilinks keeps them in the build
     # although they are not in _toc.yml (only_build_toc_files).
     autosummary_generate: true
+    # what the API reference leaves out, by rule: the book's machinery and the exercises' checkers
+    apilinks_undocumented: [apr_small.booktools, apr_small.exercises]
     templates_path: ["book/_templates"]
     autodoc_member_order: bysource
     # a method without its own docstring (forward) is not documented with torch's text

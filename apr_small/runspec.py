@@ -8,7 +8,8 @@ disagree about what "the same run" means:
 * :func:`apr_small.train.fit` stores the description in its checkpoint and refuses to
   resume a checkpoint whose description differs (naming the entries that differ);
 * :func:`apr_small.course.experiments.train_and_evaluate` hashes it into the run key that names
-  the run's checkpoint folder.
+  the run's checkpoint folder, together with :func:`code_version`, the hash of the source
+  files that can change a result (:data:`RESULT_MODULES`).
 
 Rules (our choices):
 
@@ -40,16 +41,61 @@ import hashlib
 import json
 import re
 import types
-from pathlib import PurePath
+from pathlib import Path, PurePath
 from typing import Any
 
 import numpy as np
 import torch
 import torch.nn as nn
 
-__all__ = ["describe", "spec_digest", "spec_diff"]
+__all__ = ["describe", "spec_digest", "spec_diff", "code_version", "RESULT_MODULES", "NON_RESULT_MODULES"]
+
+#: the source files (relative to the package, globs) that can change a trained model or a
+#: metric: the science, the training engine, and the course's protocols and experiments.
+#: :func:`code_version` hashes exactly these, so a change to them retrains every cached run.
+RESULT_MODULES = (
+    "__init__.py", "config.py", "runspec.py", "geometry.py", "camera.py", "render.py", "textures.py",
+    "scenes.py", "data/*.py", "losses.py", "models/*.py", "evaluate.py", "baselines.py", "retrieval.py",
+    "train/*.py", "course/__init__.py", "course/protocols.py", "course/experiments.py",
+)
+#: the source files that cannot change a number (figures, files, tables, the command line's
+#: printing, the book's machinery, the exercises' checkers): editing them keeps every cached
+#: run. Every ``.py`` file of the package is in exactly one of the two lists (tested).
+NON_RESULT_MODULES = (
+    "io.py", "plotting.py", "course/results.py", "course/report.py", "course/cli.py", "course/bench.py",
+    "course/bench_render.py", "exercises/*.py", "booktools/*.py", "booktools/*/*.py",
+)
 
 _SMALL = 16  # tensors with at most this many numbers are described by their values
+
+
+def result_files(root: Path | None = None) -> list[Path]:
+    """The files :func:`code_version` hashes: :data:`RESULT_MODULES` under ``root`` (default:
+    this package), sorted; a pattern that matches nothing raises ``FileNotFoundError``."""
+    root = Path(__file__).resolve().parent if root is None else Path(root)
+    files: set[Path] = set()
+    for pattern in RESULT_MODULES:
+        matched = [p for p in root.glob(pattern) if p.is_file()]
+        if not matched:
+            raise FileNotFoundError(f"code_version: {pattern!r} matches no file under {root}")
+        files.update(matched)
+    return sorted(files)
+
+
+@functools.lru_cache(maxsize=8)
+def code_version(root: Path | None = None) -> str:
+    """12 hex digits of sha256 over the path and bytes of each file of :func:`result_files`.
+
+    It changes when the science, the engine or the protocols change, and stays the same when
+    only the book's tools, the exercises' checkers, plots or tables change (:data:`NON_RESULT_MODULES`).
+    ``root``: another copy of the package (tests); cached per root for the life of the process.
+    """
+    root = Path(__file__).resolve().parent if root is None else Path(root)
+    h = hashlib.sha256()
+    for path in result_files(root):
+        h.update(path.relative_to(root).as_posix().encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()[:12]
 
 
 def spec_digest(description: Any, length: int = 16) -> str:

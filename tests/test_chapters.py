@@ -4,7 +4,8 @@ from pathlib import Path
 
 import pytest
 
-from apr_small.booktools.run_chapter import execute, toc_chapters, toc_files
+from apr_small.booktools.run_chapter import execute
+from apr_small.booktools.toc import toc_chapters, toc_files
 
 ROOT = Path(__file__).resolve().parents[1]
 CHAPTERS = [p.relative_to(ROOT).with_suffix("").as_posix() for p in toc_chapters(ROOT)]

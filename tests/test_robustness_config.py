@@ -2,6 +2,7 @@
 broadcast pose errors, NaN metrics in JSON, and the one description of a run (issue 11)."""
 
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -32,7 +33,8 @@ def test_empty_environment_variables_mean_the_defaults(tmp_path, monkeypatch):
 
 def test_run_chapter_validates_a_budget_from_the_environment(monkeypatch, capsys):
     ran = []
-    monkeypatch.setattr(run_chapter, "execute", lambda path, out: ran.append(path) or 0.0)
+    envs = []
+    monkeypatch.setattr(run_chapter, "execute", lambda path, out, env: ran.append(path) or envs.append(env) or 0.0)
     monkeypatch.setenv("APR_BUDGET", "bogus")
     with pytest.raises(SystemExit) as err:
         run_chapter.main(["chapters/01_rotations.md"])
@@ -40,6 +42,9 @@ def test_run_chapter_validates_a_budget_from_the_environment(monkeypatch, capsys
     monkeypatch.setenv("APR_BUDGET", "")  # empty: the default
     assert run_chapter.main(["chapters/01_rotations.md"]) == 0 and ran == [Path("chapters/01_rotations.md")]
     assert "APR_BUDGET=book" in capsys.readouterr().out
+    # the kernel gets the budget and the chapter's name in its own environment, not in ours
+    assert envs[0]["APR_BUDGET"] == "book" and envs[0]["APR_CHAPTER"] == "01_rotations"
+    assert os.environ.get("APR_CHAPTER") is None and os.environ["APR_BUDGET"] == ""
 
 
 def test_pose_errors_do_not_broadcast_silently():

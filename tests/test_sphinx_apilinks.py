@@ -75,7 +75,7 @@ def test_mention_target(text, target):
 
 def test_imported_names_resolve_aliases_and_disambiguate():
     imported = {"G": "apr_small.train", "VARIANTS": "apr_small.models.canet.VARIANTS",
-                "P": "apr_small.plotting", "camera": "apr_small.camera", "standard_fit": "", "experiments": "apr_small.course.experiments"}
+                "P": "apr_small.plotting", "standard_fit": "", "experiments": "apr_small.course.experiments"}
     assert mention_target("G.fit(model)", NAMES, MODULES, imported) == "apr_small.train.fit"
     assert mention_target("G", NAMES, MODULES, imported) is None  # bare: never a module
     assert mention_target("experiments.standard_fit()", NAMES, MODULES, imported) == \
@@ -111,7 +111,7 @@ def test_imported_names_reads_import_statements():
         "fit": "apr_small.train.fit",  # bound last by the import
         "G": "apr_small.geometry",
         "experiments": "apr_small.course.experiments",
-        "P": "apr_small.plotting",
+        "P": "apr_small.plotting", "camera": "apr_small.camera",
         "MultiHeadSelfAttention": "apr_small.models.transformer.MultiHeadSelfAttention",
         "encoder_layer_parameters": "apr_small.models.transformer.encoder_layer_parameters",
     }

@@ -32,44 +32,11 @@ import time
 from pathlib import Path
 
 from ..config import BUDGETS, budget, child_env
-
-
-def toc_files(root: Path) -> list[str]:
-    """Every file listed in ``root/_toc.yml`` (without suffix), in book order, the root page first."""
-    import yaml
-
-    found: list[str] = []
-
-    def walk(node):
-        if isinstance(node, dict):
-            if "file" in node:
-                found.append(node["file"])
-            for key in ("parts", "chapters", "sections"):
-                for child in node.get(key, []):
-                    walk(child)
-
-    toc = yaml.safe_load((Path(root) / "_toc.yml").read_text())
-    found.append(toc["root"])
-    walk(toc)
-    return found
-
-
-def toc_chapters(root: Path) -> list[Path]:
-    """The chapter notebooks (``chapters/*.md``) listed in ``root/_toc.yml``, in book order."""
-    return [Path(root) / f"{f}.md" for f in toc_files(root) if f.startswith("chapters/")]
+from .toc import toc_chapters, toc_parts
 
 
 #: toc parts whose chapters read the other chapters' runs: with ``--jobs`` they run last, alone
 RUN_LAST_PARTS = ("Benchmarks",)
-
-
-def toc_parts(root: Path) -> dict[str, str]:
-    """``{file: caption of its part}`` for every file of ``root/_toc.yml`` listed under a part."""
-    import yaml
-
-    toc = yaml.safe_load((Path(root) / "_toc.yml").read_text())
-    return {c["file"]: part.get("caption", "") for part in toc.get("parts", [])
-            for c in part.get("chapters", []) if "file" in c}
 
 
 def read_chapter(path: Path):

@@ -256,13 +256,22 @@ def _resolve_imported(app, env, node, contnode):
 
 
 def _keep_api_stubs(app, config) -> None:
+    """Keep the generated module pages in the build, except those of the undocumented packages.
+
+    ``apilinks_undocumented`` (packages) is the one rule of what the API reference leaves out:
+    their stubs, which autosummary's recursion writes anyway, are excluded from the build, and
+    the page template (``autosummary_context["undocumented"]``) leaves them out of the lists."""
     stub_dir = config.apilinks_stub_dir.rstrip("/") + "/"
+    undocumented = list(config.apilinks_undocumented)
     config.exclude_patterns = [p for p in config.exclude_patterns if not p.startswith(stub_dir)]
+    config.exclude_patterns += [f"{stub_dir}{m}{tail}.rst" for m in undocumented for tail in ("", ".*")]
+    config.autosummary_context = dict(config.autosummary_context or {}, undocumented=undocumented)
 
 
 def setup(app):
     app.add_config_value("apilinks_docs", ["chapters/*"], "env")
     app.add_config_value("apilinks_stub_dir", "book/api", "env")
+    app.add_config_value("apilinks_undocumented", ["apr_small.booktools", "apr_small.exercises"], "env")
     # after sphinx_external_toc's own config-inited handler (priority 900) adds the exclusions
     app.connect("config-inited", _keep_api_stubs, priority=950)
     app.connect("env-updated", _forget_index)

@@ -29,7 +29,7 @@ def collect_runs() -> dict:
     """``{chapter: {"trained": n, "cached": n, "steps": total, "seconds": total, "runs": [names]}}``."""
     from ...course import results
     from ...config import budget
-    from ...course.experiments import code_version
+    from ...runspec import code_version
 
     out: dict = {}
 

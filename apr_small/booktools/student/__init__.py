@@ -11,7 +11,8 @@ removing the solutions), :mod:`~apr_small.booktools.student.plain` (MyST -> plai
 """
 
 from .chapter import PLACEHOLDER, Chapter, Exercise, is_stub, scan, strip_solutions
-from .edition import (INSTRUCTOR_PAGES, book_chapters, main, student_notebook, write_student_config,
+from .book import book_chapters
+from .edition import (INSTRUCTOR_PAGES, main, student_notebook, write_student_config,
                       write_student_notebooks, write_student_sources)
 
 __all__ = ["PLACEHOLDER", "Chapter", "Exercise", "INSTRUCTOR_PAGES", "book_chapters", "is_stub", "main", "scan",

@@ -30,31 +30,14 @@ import sys
 from pathlib import Path
 
 from ...config import budget, child_env
-from ..run_chapter import toc_chapters
-from .chapter import Chapter, is_stub, scan, strip_solutions
-from .plain import References, citations_from_bibtex, plain_markdown
+from ..toc import toc_chapters
+from .book import book_chapters, book_citations
+from .chapter import Chapter, is_stub, strip_solutions
+from .plain import References, plain_markdown
 
 #: front-matter pages that stay out of the student HTML
 INSTRUCTOR_PAGES = ("book/instructors", "book/build_report")
 _DOC_ROLE = re.compile(r"\{doc\}`(?:[^`<]*<)?(?P<path>[^`<>]+)>?`")
-
-
-def book_chapters(root: Path) -> dict[str, Chapter]:
-    """Every chapter of the TOC, scanned for its numbered exercises, equations and theorems."""
-    import jupytext
-
-    return {md.stem: scan(jupytext.read(md), md) for md in toc_chapters(root)}
-
-
-def book_citations(root: Path) -> dict[str, tuple[str, str]]:
-    """``key -> (authors, year)`` from the bibliography files named in ``_config.yml``."""
-    import yaml
-
-    config = yaml.safe_load((Path(root) / "_config.yml").read_text())
-    out = {}
-    for bib in config.get("bibtex_bibfiles", []):
-        out.update(citations_from_bibtex(Path(root) / bib))
-    return out
 
 
 def glue_values(nb) -> dict[str, str]:

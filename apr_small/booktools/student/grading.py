@@ -186,8 +186,8 @@ def write_course(root: Path, course: Path, glue: dict[str, dict] | None = None) 
     import jupytext
     import nbformat
 
-    from ..run_chapter import toc_chapters
-    from .edition import book_chapters, book_citations
+    from ..toc import toc_chapters
+    from .book import book_chapters, book_citations
 
     root, course = Path(root), Path(course)
     chapters, citations = book_chapters(root), book_citations(root)
