@@ -83,6 +83,9 @@ def test_resume_is_bit_identical(data, tmp_path):
     assert _same(ref, m)
     assert torch.equal(ref_loss.s_t, loss.s_t) and torch.equal(ref_loss.s_q, loss.s_q)
     assert h.train_loss == h_ref.train_loss and h.epochs == 4
+    assert h_ref.resumed_at == 0 and h.resumed_at == 2          # epochs done when the call began
+    assert "resumed_at" not in h.as_dict()                      # the call, not the run: not stored
+    assert fit(_model(), train, loss=HomoscedasticLoss(), checkpoint_dir=tmp_path, **kw).resumed_at == 4
 
 
 def test_param_groups_and_plain_loss(data):
@@ -94,18 +97,42 @@ def test_param_groups_and_plain_loss(data):
     assert names["backbone"]["lr"] == 1e-4 and names["head"]["lr"] == 1e-3 and names["loss"]["weight_decay"] == 0.0
     n_model = sum(p.numel() for g in groups[:2] for p in g["params"])
     assert n_model == sum(p.numel() for p in m.parameters())
-    # a plain function as loss, a time budget, no schedule, augmentation with a generator
+    # a plain function as loss, no schedule, augmentation with a generator
     seen = []
 
     def augment(images, generator):
         seen.append(images.shape)
         return (images + 0.01 * torch.randn(images.shape, generator=generator)).clamp(0, 1)
 
-    h = fit(m, train, loss=lambda p, t: posenet_loss(p, t, beta=10.0), time_budget_s=0.5, epochs=50,
-            batch_size=16, schedule=None, augment=augment, progress=False)
-    assert 1 <= h.epochs < 50 and h.s_t[-1] is None and seen
+    h = fit(m, train, loss=lambda p, t: posenet_loss(p, t, beta=10.0), epochs=2, batch_size=16, schedule=None,
+            augment=augment, progress=False)
+    assert h.epochs == 2 and h.s_t[-1] is None and len(seen) == 2 * 3 and h.lr == [1e-3, 1e-3]
     with pytest.raises(ValueError, match="schedule"):
         fit(m, train, epochs=1, schedule="linear", progress=False)
+
+
+def test_a_run_needs_a_length(data):
+    """No default number of epochs (it depended on the budget): epochs or max_steps must be given."""
+    train, _ = data
+    with pytest.raises(ValueError, match="epochs=... or max_steps="):
+        fit(_model(), train, progress=False)
+    with pytest.raises(ValueError, match="max_steps must be >= 1"):
+        fit(_model(), train, max_steps=0, progress=False)
+    with pytest.raises(ValueError, match="epochs must be >= 1"):
+        fit(_model(), train, epochs=0, progress=False)
+
+
+def test_schedule_rules():
+    import math
+
+    from apr_small.train.schedule import EpochCosine, cosine, step_size, steps_per_epoch, steps_to_epochs
+
+    assert cosine(0, 10) == 1.0 and cosine(10, 10) == pytest.approx(0.01) and cosine(5, 10) == pytest.approx(0.505)
+    assert cosine(3, 7) == 0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * 3 / 7))   # bit for bit, as fit used it
+    assert EpochCosine(4)(9) == cosine(4, 4)                                       # held at the floor after the run
+    assert [step_size(e) for e in (1, 2, 3, 30)] == [1, 1, 2, 20]
+    assert steps_per_epoch(100, 32) == 3 and steps_per_epoch(32, 32) == 1 and steps_per_epoch(5, 32) == 1
+    assert steps_to_epochs(7, 100, 32) == 3
 
 
 def test_max_steps_stops_exactly_and_decays_the_cosine_per_step():

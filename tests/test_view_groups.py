@@ -88,7 +88,7 @@ def test_dataset_redraws_random_groups_per_epoch_and_is_seeded():
 
 
 def test_dataset_feeds_fit_with_a_new_graph_each_epoch():
-    from apr_small.train import _set_epoch
+    from apr_small.train.engine import _set_epoch
 
     ds = ViewGroupDataset(_Frames(), 2, "random", seed=4)
     seen = set()
