@@ -65,16 +65,22 @@ def _head(c, feat):
 
 
 def expected_params(size, variant):
-    cfg = PAPER if size == "paper" else TINY
-    r, w, layers = cfg["reduction"], cfg["width"], cfg["layers"]
-    spatial = {"plain": None, "cbam": lambda p: 9 * p * p + _cbam(p, r),
-               "cam": lambda p: _cam(p, r), "cam_dam": lambda p: _cam(p, r)}[variant]
+    cfg, row = PAPER if size == "paper" else TINY, VARIANTS[variant]
+    r, w, layers = cfg.reduction, cfg.width, cfg.layers
+    spatial = {"conv": None, "cbam": lambda p: 9 * p * p + _cbam(p, r), "cam": lambda p: _cam(p, r)}[row.spatial]
     n = _resnet_bottleneck(layers, w, spatial=spatial)
     c = w * 8 * 4
-    n += _head(c, cfg["feat_dim"])
-    if variant == "cam_dam":
+    n += _head(c, cfg.feat_dim)
+    if row.dam:
         n += _dam(c)
     return n
+
+
+def test_variants_are_table6():
+    assert list(VARIANTS) == ["plain", "cbam", "cam", "cam_dam"]          # the paper's column order
+    assert [(v.spatial, v.dam) for v in VARIANTS.values()] == [("conv", False), ("cbam", False), ("cam", False),
+                                                               ("cam", True)]
+    assert VARIANTS["cam_dam"].paper_office == (0.21, 5.03) and VARIANTS["plain"].paper_7scenes == (0.27, 10.17)
 
 
 def test_formula_reproduces_resnet50():
@@ -136,8 +142,12 @@ def test_groups_rule():
 
 
 def test_bad_variant_and_kwargs_pass_through():
-    with pytest.raises(ValueError, match="variant"):
+    with pytest.raises(ValueError, match="unknown variant 'acmix' of model 'canet'; known variants: 'plain'"):
         build_model("canet", "tiny", variant="acmix")
+    with pytest.raises(ValueError, match="last_stride must be 1 or 2"):
+        build_model("canet", "tiny", last_stride=3)
+    with pytest.raises(ValueError, match=r"unknown canet option\(s\) \['depth'\]"):
+        build_model("canet", "tiny", depth=3)
     m = build_model("canet", "tiny", variant="cam", last_stride=2, feat_dim=64)
     assert m.dam is None and m.head.fc.out_features == 64
     assert m.features(torch.rand(1, 3, 64, 64)).shape[-1] == 2

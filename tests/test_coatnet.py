@@ -15,13 +15,14 @@ from _fake_data import train_on_batch
 from apr_small.losses import HomoscedasticLoss
 from apr_small.models import build_model, count_parameters
 from apr_small.models.coatnet import (
-    TABLE1,
+    PAPER,
     TINY,
+    VARIANTS,
     MBConv,
     RelativeAttention,
     RelativePositionBias,
     TransformerBlock,
-    resolve_cfg,
+    resolve_config,
     scaled_dot_product,
 )
 from apr_small.models.cohatnet import HYBRID, HybridTransformerBlock
@@ -142,7 +143,7 @@ def test_code_variant_differs_from_the_authors_count_by_three_named_terms():
     # 3. FFN 4 C_out (not 4 C_in) wide in the first hybrid block of S3 and S4
     ffn = sum((2 * o + 1) * (4 * o - 4 * i) for i, o in firsts[2:])
     assert (expansion, se, ffn) == (2_379_520, 1_189_408, 2_951_424)
-    assert _network(resolve_cfg("paper"), _hybrid_code, "code") - _authors_cohatnet() == expansion + se + ffn
+    assert _network(resolve_config("paper"), _hybrid_code, "code") - _authors_cohatnet() == expansion + se + ffn
 
 # ----------------------------------------------------------------------------- blocks
 
@@ -172,7 +173,7 @@ def test_attention_block_counts(cin, cout, stride):
 
 
 def _preset(name):
-    return {k: v for k, v in HYBRID[name].items() if k != "head"}
+    return HYBRID[name].block_options()
 
 
 def _softmax_by_hand(s):
@@ -308,8 +309,8 @@ def test_tiny_shapes_unit_q_grids_and_count(name, kw, in_channels):
 
 
 def test_paper_grids_at_64_px_leave_s4_two_by_two():
-    assert TABLE1[0].grids(64) == [(32, 32), (16, 16), (8, 8), (4, 4), (2, 2)]
-    assert TABLE1[0].grids() == [(128, 128), (64, 64), (32, 32), (16, 16), (8, 8)]     # 256 px
+    assert PAPER.grids(64) == [(32, 32), (16, 16), (8, 8), (4, 4), (2, 2)]
+    assert PAPER.grids() == [(128, 128), (64, 64), (32, 32), (16, 16), (8, 8)]     # 256 px
 
 
 @pytest.fixture(scope="module")
@@ -320,7 +321,7 @@ def paper_models():
 
 
 def test_paper_counts(paper_models):
-    cfg224, cfg256 = resolve_cfg("paper", image_size=224), resolve_cfg("paper")
+    cfg224, cfg256 = resolve_config("paper", image_size=224), resolve_config("paper")
     coat = paper_models["coatnet"]
     assert count_parameters(coat) == _network(cfg224, _transformer) == 23_682_067
     # like with like: our backbone + timm's 1000-class head is within 0.01 % of timm's 25,036,820
@@ -335,7 +336,7 @@ def test_paper_counts(paper_models):
 def test_paper_code_variant_count_and_forward():
     torch.manual_seed(0)
     m = build_model("cohatnet", "paper", hybrid="code").eval()
-    assert count_parameters(m) == _network(resolve_cfg("paper"), _hybrid_code, "code")
+    assert count_parameters(m) == _network(resolve_config("paper"), _hybrid_code, "code")
     with torch.no_grad():
         out = m(torch.rand(1, 3, 256, 256))
     assert out["t"].shape == (1, 3) and [tuple(a.shape) for a in m.attention_maps()][-1] == (1, 8, 64, 64)
@@ -355,23 +356,41 @@ def test_paper_forward_224(paper_models, name):
 
 
 def test_table1_variants_are_one_argument_away():
-    assert resolve_cfg("paper", 4).depths == (2, 2, 12, 28, 2)
-    assert resolve_cfg("paper", 4).dims == (192, 192, 384, 768, 1536)
-    assert resolve_cfg("paper", 2).dims[-1] == 1024
+    assert resolve_config("paper", "4").depths == (2, 2, 12, 28, 2)
+    assert resolve_config("paper", "4").dims == (192, 192, 384, 768, 1536)
+    assert resolve_config("paper", "2").dims[-1] == 1024
+    assert resolve_config("paper") == PAPER and resolve_config("tiny") == TINY    # row "0" is the default
     # variant 4's block counts with narrow widths (the real CoHatNet-4 is too large for a unit test)
-    m = build_model("cohatnet", "paper", variant=4, dims=(8, 8, 16, 32, 64))
+    m = build_model("cohatnet", "paper", variant="4", dims=(8, 8, 16, 32, 64))
     assert [len(s) for s in m.backbone[1:]] == [2, 12, 28, 2] and len(m.backbone[0]) == 2 * 3
     # Table 8's knobs: MBConv expansion r and depthwise kernel k
     m = build_model("cohatnet", "tiny", expansion=2, kernel_size=5)
-    assert count_parameters(m) == _network(resolve_cfg("tiny", expansion=2, kernel_size=5),
+    assert count_parameters(m) == _network(resolve_config("tiny", expansion=2, kernel_size=5),
                                            lambda a, b, s, g, dh: _hybrid_paper(a, b, s, g, dh, 2, 5))
 
 
+def test_tiny_rows_follow_the_scaling_rule():
+    """The tiny columns of Table 1: TINY scaled as row k scales row 0 (the rule at coatnet.VARIANTS)."""
+    row0 = VARIANTS["0"]
+    assert row0.config("paper") == PAPER and row0.config("tiny") == TINY
+    for k, row in VARIANTS.items():
+        depths = tuple(max(1, round(L / L0)) * t for L, L0, t in zip(row.depths, row0.depths, TINY.depths))
+        step = (8, 8, 8, TINY.dim_head, TINY.dim_head)
+        dims = tuple(s * round(t * D / D0 / s) for D, D0, t, s in zip(row.dims, row0.dims, TINY.dims, step))
+        assert (row.tiny_depths, row.tiny_dims) == (depths, dims), k
+    m = build_model("cohatnet", "tiny", variant="4")
+    assert [len(s) for s in m.backbone[1:]] == [1, 4, 6, 1] and m.cfg.dims == (24, 16, 32, 64, 128)
+    with torch.no_grad():
+        assert m.eval()(torch.rand(1, 3, 64, 64))["q"].shape == (1, 4)
+
+
 def test_bad_arguments():
-    with pytest.raises(ValueError, match="Table 1 has"):
-        build_model("cohatnet", "paper", variant=7)
-    with pytest.raises(ValueError, match="needs size='paper'"):
+    with pytest.raises(ValueError, match="unknown variant '7' of model 'cohatnet'; known variants: '0', '1'"):
+        build_model("cohatnet", "paper", variant="7")
+    with pytest.raises(ValueError, match="unknown variant 1 of model 'coatnet'"):    # names are strings
         build_model("coatnet", "tiny", variant=1)
+    with pytest.raises(ValueError, match=r"unknown coatnet option\(s\) \['depth'\]"):
+        build_model("coatnet", "tiny", depth=3)
     with pytest.raises(ValueError, match="unknown hybrid block"):
         build_model("cohatnet", "tiny", hybrid="both")
     with pytest.raises(ValueError, match="norm must be"):

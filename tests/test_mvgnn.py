@@ -5,6 +5,7 @@ model's kept edges, learning a fixed batch, and the paper-size forward pass at 2
 
 import itertools
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -16,7 +17,7 @@ from apr_small.data import MultiViewDataset
 from apr_small.geometry import quat_canonical, quat_exp, quat_log, random_quat
 from apr_small.losses import HomoscedasticLoss, relative_poses
 from apr_small.models import build_model, count_parameters, list_models
-from apr_small.models.mvgnn import (PAPER, REVIEW_ABLATION, TINY, MessagePassing, MVGNNLoss, edge_pooling,
+from apr_small.models.mvgnn import (PAPER, TINY, VARIANTS, MessagePassing, MVGNNLoss, edge_pooling,
                                     full_graph, kept_edge_count, view_attention, view_similarity)
 
 
@@ -64,7 +65,7 @@ def test_registered_in_channels_one_view_and_bad_input():
         m(torch.rand(2, 4, 32, 32))
     for bad, match in [({"mp_layers": 5}, "mp_layers must be 1 to 4"), ({"messages": "mlp"}, "messages must be"),
                        ({"edge_keep_ratio": 0.0}, "edge_keep_ratio must be in"),
-                       ({"layers": 3}, "unknown MV-GNN option")]:
+                       ({"layers": 3}, "unknown mvgnn option"), ({"variant": "mp5"}, "known variants: 'mp1'")]:
         with pytest.raises(ValueError, match=match):
             build_model("mvgnn", **bad)
 
@@ -277,9 +278,15 @@ def test_multiview_dataset_feeds_the_model_and_the_loss():
 
 
 def test_review_ablation_rows_build():
-    for row in REVIEW_ABLATION:
-        m = build_model("mvgnn", **row["model"])
-        assert m.config.mp_layers == row["model"]["mp_layers"] and len(row["loop1"]) == 2
+    assert list(VARIANTS) == ["mp1", "mp2", "mp3", "mp4", "mp1_nograph", "mp1_vector"]
+    for name, row in VARIANTS.items():
+        m = build_model("mvgnn", variant=name)
+        assert (m.config.mp_layers, m.config.messages) == (row.mp_layers, row.messages) and len(row.loop1) == 2
+        assert replace(m.config, mp_layers=TINY.mp_layers, messages=TINY.messages) == TINY  # nothing else changes
+    assert [v.graph_loss for v in VARIANTS.values()] == [True, True, True, True, False, False]
+    # the default is the size's own depth: the tiny model is row mp2's, the paper model row mp4's
+    assert TINY.mp_layers == VARIANTS["mp2"].mp_layers and PAPER.mp_layers == VARIANTS["mp4"].mp_layers
+    assert build_model("mvgnn", variant="mp3", mp_layers=1).config.mp_layers == 1        # keywords win
 
 
 # ----------------------------------------------------------------------------- paper size

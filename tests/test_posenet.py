@@ -30,6 +30,19 @@ def test_paper_parameter_count():
     assert n == expected == 22_349_639
 
 
+def test_sizes_variant_and_overrides():
+    from apr_small.models.posenet import PAPER, TINY, VARIANTS
+
+    assert (PAPER.backbone, PAPER.feat_dim, TINY.backbone, TINY.feat_dim) == ("resnet34", 2048, "resnet_tiny", 256)
+    assert list(VARIANTS) == ["resnet34"]
+    m = build_model("posenet", "tiny", width=8, feat_dim=64, dropout=0.2)
+    assert m.backbone.stage_channels[0] == 8 and m.head.fc.out_features == 64 and m.head.dropout == 0.2
+    with pytest.raises(ValueError, match=r"unknown posenet option\(s\) \['depth'\]"):
+        build_model("posenet", depth=3)
+    with pytest.raises(ValueError, match="unknown PoseNet backbone 'vgg'"):
+        build_model("posenet", backbone="vgg")
+
+
 def test_learns_a_fixed_batch():
     torch.manual_seed(0)
     m = build_model("posenet", "tiny")

@@ -93,7 +93,7 @@ def test_bad_input_and_options():
         build_model("transapr", "tiny", temporal=False)
     with pytest.raises(ValueError, match="levels"):
         build_model("transapr", "tiny", levels=(1, 2, 4))
-    with pytest.raises(ValueError, match="unknown TransAPR option"):
+    with pytest.raises(ValueError, match="unknown transapr option"):
         build_model("transapr", "tiny", depth=3)
     with pytest.raises(ValueError, match="divisible"):
         MultiHeadSelfAttention(10, 4)

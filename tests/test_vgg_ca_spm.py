@@ -33,9 +33,9 @@ def expected_params(c, spm_c, reduce, width, variant, batch_norm=False):
     """Hand decomposition: VGG + attention (two 1x1 C->C) + SPM (four 3x3) + 1x1 chain + heads."""
     opts = VARIANTS[variant]
     total = vgg10(width, batch_norm)
-    total += 2 * conv(c, c) if opts["attention"] else 0
+    total += 2 * conv(c, c) if opts.attention else 0
     c_in = c
-    if opts["spm"]:
+    if opts.spm:
         total += 4 * conv(c, spm_c, 3)
         c_in = 4 * spm_c
     for r in reduce:
@@ -73,7 +73,7 @@ def test_tiny_shapes_and_unit_quaternion(variant):
     assert (out["q"][:, 0] >= 0).all()
     shapes = model.forward_shapes(x)
     assert shapes["vgg"] == (3, 32, 8, 8)  # output stride 8
-    if VARIANTS[variant]["spm"]:
+    if VARIANTS[variant].spm:
         assert shapes["spm"] == (3, 128, 8, 8)  # dilated convs keep the resolution
     assert shapes["pooled"] == (3, 32)
 
@@ -87,7 +87,7 @@ def test_paper_forward_at_paper_input_size(variant):
         out = model.forward_shapes(x, keep=True)
         pred = model(x)
     assert out["vgg"].shape == (1, 512, 28, 28)
-    if VARIANTS[variant]["spm"]:
+    if VARIANTS[variant].spm:
         assert out["spm"].shape == (1, 2048, 28, 28)
     assert out["reducer"].shape == (1, 128, 28, 28)
     assert pred["t"].shape == (1, 3) and pred["q"].shape == (1, 4)

@@ -16,7 +16,8 @@ The network, stage by stage (Fig. 1 and Table 1 of the paper):
 4. **Loss**, Eq. (14): :func:`canet_loss`, the learned-weight loss with the L1 norm on
    translation and ``1 - <q_hat, q>^2`` on rotation, ``beta_0 = 0``, ``gamma_0 = -3``.
 
-Ablation variants (Table 6 of the paper), ``variant=``:
+Ablation variants (Table 6 of the paper), ``variant=``, the rows of :data:`VARIANTS`
+(:class:`CANetVariant`, with the paper's 7-Scenes medians):
 
 * ``"plain"``  -- "None": plain ResNet bottlenecks (3x3 convolution), no DAM;
 * ``"cbam"``   -- "None + CBAM": the spatial slot is a 3x3 convolution followed by CBAM;
@@ -24,6 +25,7 @@ Ablation variants (Table 6 of the paper), ``variant=``:
 * ``"cam_dam"`` (default) -- "None + CABo + DAM": the full CA-Net.
 
 Table 6's "None + ACmix" column is omitted: ACmix (Pan et al., 2022) is not built here.
+The sizes are :data:`PAPER` and :data:`TINY` (:class:`CANetConfig`).
 
 Interpretation choices (the paper leaves these open; each is a keyword argument):
 
@@ -69,29 +71,65 @@ with its 1000-class classifier has 25.6 M.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Sequence
 
 import torch
 import torch.nn as nn
 
 from ..losses import HomoscedasticLoss
-from . import register_model
+from . import configure, register_model, variant_row
 from .backbones import ResNet, conv3x3
 from .blocks import CBAM, CascadeAttention, DualAttention, PyramidSplitAttention, canet_groups
 from .posenet import PoseHead
 
-__all__ = ["CANet", "VARIANTS", "adapted_groups", "cam_factory", "cbam_factory", "canet_loss",
-           "build_canet", "PAPER", "TINY"]
+__all__ = ["CANet", "CANetConfig", "CANetVariant", "VARIANTS", "PAPER", "TINY", "adapted_groups", "cam_factory",
+           "cbam_factory", "canet_loss", "build_canet"]
 
-#: the attention variants of CA-Net's ablation
-VARIANTS = ("plain", "cbam", "cam", "cam_dam")
 KERNELS = (3, 5, 7, 9)
 
-#: The two sizes: ResNet layout, width, SE/CBAM reduction, head width, dropout, last stride.
-PAPER = {"layers": (3, 4, 6, 3), "width": 64, "reduction": 16, "feat_dim": 2048, "dropout": 0.5,
-         "last_stride": 2}
-TINY = {"layers": (1, 1, 1, 1), "width": 8, "reduction": 2, "feat_dim": 256, "dropout": 0.1,
-        "last_stride": 1}
+
+@dataclass(frozen=True)
+class CANetConfig:
+    """One size of CA-Net: the ResNet ``layers`` (bottlenecks per stage) and ``width`` (stage-1
+    bottleneck width), the SE/CBAM ``reduction``, the head's ``feat_dim`` and ``dropout``, and the
+    stride of the last stage (``last_stride`` 1: output stride 16)."""
+
+    layers: tuple[int, int, int, int]
+    width: int
+    reduction: int
+    feat_dim: int
+    dropout: float
+    last_stride: int
+
+
+#: ResNet-50 layout (Table 1 of the paper), SE reduction 16 (EPSANet), 2048-d head, dropout 0.5
+PAPER = CANetConfig(layers=(3, 4, 6, 3), width=64, reduction=16, feat_dim=2048, dropout=0.5, last_stride=2)
+#: the CPU model of the book (our choice; see the module docstring)
+TINY = CANetConfig(layers=(1, 1, 1, 1), width=8, reduction=2, feat_dim=256, dropout=0.1, last_stride=1)
+
+
+@dataclass(frozen=True)
+class CANetVariant:
+    """A column of Table 6 of CA-Net: the bottleneck's spatial slot (``"conv"``: the plain 3x3
+    convolution, ``"cbam"``: 3x3 convolution + CBAM, ``"cam"``: CAM, i.e. a CABo), whether the DAM
+    follows the encoder, and the paper's median errors (m, deg) on 7-Scenes Office and averaged
+    over the seven scenes."""
+
+    row: str
+    spatial: str
+    dam: bool
+    paper_office: tuple[float, float]
+    paper_7scenes: tuple[float, float]
+
+
+#: Table 6 of the paper (ResNet-50 encoder), in its order; "None + ACmix" is not built
+VARIANTS = {
+    "plain": CANetVariant("None (plain ResNet)", "conv", False, (0.31, 8.51), (0.27, 10.17)),
+    "cbam": CANetVariant("None + CBAM", "cbam", False, (0.26, 7.84), (0.23, 8.85)),
+    "cam": CANetVariant("None + CABo", "cam", False, (0.22, 8.39), (0.22, 8.63)),
+    "cam_dam": CANetVariant("None + CABo + DAM", "cam", True, (0.21, 5.03), (0.19, 7.44)),
+}
 
 
 def adapted_groups(channels: int, kernels: Sequence[int] = KERNELS) -> tuple[int, ...]:
@@ -216,39 +254,32 @@ def _unstride_last_stage(backbone: ResNet) -> None:
             m.stride = (1, 1)
 
 
-@register_model("canet")
+@register_model("canet", VARIANTS)
 def build_canet(size: str = "tiny", in_channels: int = 3, variant: str = "cam_dam", cam: str = "literal",
                 dam_reduction: int = 8, dam_kernel: int = 1, dam_identity_init: bool = True,
-                dam_max_minus: bool = False,
-                width: int | None = None, feat_dim: int | None = None, dropout: float | None = None,
-                last_stride: int | None = None) -> CANet:
+                dam_max_minus: bool = False, **overrides) -> CANet:
     """CA-Net builder, registered as ``"canet"``: ``build_model("canet", size, variant=...)``.
 
-    size ``"paper"``: ResNet-50 layout (3, 4, 6, 3), width 64, 2048-d features (8x8 at
-    256 px), 2048-d head, dropout 0.5. size ``"tiny"``: see the module docstring.
-    variant: one of :data:`VARIANTS`. The other keywords override the interpretation
-    choices of the module docstring.
+    size ``"paper"`` (:data:`PAPER`): ResNet-50 layout (3, 4, 6, 3), width 64, 2048-d features
+    (8x8 at 256 px), 2048-d head, dropout 0.5. size ``"tiny"`` (:data:`TINY`): see the module
+    docstring. variant: a key of :data:`VARIANTS` (Table 6). ``overrides``: fields of
+    :class:`CANetConfig` (``width``, ``feat_dim``, ``dropout``, ``last_stride``, ...); the other
+    keywords are the interpretation choices of the module docstring.
     """
-    if variant not in VARIANTS:
-        raise ValueError(f"unknown CA-Net variant {variant!r}; use one of {VARIANTS}")
-    cfg = dict(PAPER if size == "paper" else TINY)
-    if width is not None:
-        cfg["width"] = width
-    if last_stride is not None:
-        if last_stride not in (1, 2):
-            raise ValueError(f"last_stride must be 1 or 2, got {last_stride}")
-        cfg["last_stride"] = last_stride
-    spatial = None
-    if variant in ("cam", "cam_dam"):
-        spatial = cam_factory(cfg["reduction"], kind=cam)
-    elif variant == "cbam":
-        spatial = cbam_factory(cfg["reduction"])
-    backbone = ResNet("bottleneck", cfg["layers"], width=cfg["width"], in_channels=in_channels,
-                      spatial=spatial)
-    if cfg["last_stride"] == 1:
+    row = variant_row(VARIANTS, variant, "canet")
+    cfg, _ = configure(PAPER if size == "paper" else TINY, overrides, "canet")
+    if cfg.last_stride not in (1, 2):
+        raise ValueError(f"last_stride must be 1 or 2, got {cfg.last_stride}")
+    spatial = None                                   # "conv": the ResNet's own 3x3 convolution
+    if row.spatial == "cam":
+        spatial = cam_factory(cfg.reduction, kind=cam)
+    elif row.spatial == "cbam":
+        spatial = cbam_factory(cfg.reduction)
+    backbone = ResNet("bottleneck", cfg.layers, width=cfg.width, in_channels=in_channels, spatial=spatial)
+    if cfg.last_stride == 1:
         _unstride_last_stage(backbone)
     dam = None
-    if variant == "cam_dam":
+    if row.dam:
         c = backbone.out_channels
         dam = DualAttention(c, reduction=dam_reduction, kernel_size=dam_kernel, max_minus_energy=dam_max_minus)
         if dam_identity_init:
@@ -257,5 +288,4 @@ def build_canet(size: str = "tiny", in_channels: int = 3, variant: str = "cam_da
                 centre = dam_kernel // 2
                 dam.fuse.weight[:, :, centre, centre].copy_(0.5 * torch.eye(c))
                 dam.fuse.bias.zero_()
-    return CANet(backbone, dam, feat_dim or cfg["feat_dim"],
-                 cfg["dropout"] if dropout is None else dropout, variant)
+    return CANet(backbone, dam, cfg.feat_dim, cfg.dropout, variant)

@@ -16,8 +16,11 @@ Eq. (5), ``x <- Proj(Pool(x)) + Conv(DWConv(Conv(Norm(x), stride=2)))``; attenti
 Eq. (6), ``x <- Proj(Pool(x)) + Attention(Pool(Norm(x)))``. ``Pool`` is a 2x2 max pool with
 stride 2 in ceil mode (so every branch maps ``H -> ceil(H / 2)``), ``Proj`` a 1x1 convolution.
 
-Variants are data: :data:`TABLE1` holds the L/D rows of Table 1 of CoHatNet (CoAtNet-0 ... -4 and
-CoHatNet-0 ... -4 share them); ``build_model("coatnet", "paper", variant=k)`` picks row ``k``.
+Variants are data: :data:`VARIANTS` holds the L/D rows of Table 1 of CoHatNet (CoAtNet-0 ... -4 and
+CoHatNet-0 ... -4 share them), named ``"0"`` ... ``"4"`` (:class:`CoAtNetVariant`);
+``build_model("coatnet", "paper", variant="k")`` picks row ``k`` (default ``"0"``: :data:`PAPER`).
+Every row has a tiny size too (our rule, at :data:`VARIANTS`): the tiny model (:data:`TINY`)
+scaled as row ``k`` scales CoAtNet-0.
 
 Token grids (``h x w`` per stage S0..S4; attention runs in S3 and S4):
 
@@ -31,9 +34,9 @@ tiny          64      32          16     8      4      4
 ============  ======  ==========  =====  =====  =====  =====
 
 At 64 px the paper's strides leave S4 only 2 x 2 = 4 tokens; the tiny model's strides
-(2, 2, 2, 2, 1) keep 4 x 4 = 16 tokens in both S3 and S4 (``CoAtNetCfg.grids``).
+(2, 2, 2, 2, 1) keep 4 x 4 = 16 tokens in both S3 and S4 (``CoAtNetConfig.grids``).
 
-Choices the papers leave open (our choice; each is a field of :class:`CoAtNetCfg` or a
+Choices the papers leave open (our choice; each is a field of :class:`CoAtNetConfig` or a
 constructor argument):
 
 * MBConv: the expansion is of the block's *output* width (``mid = 4 D_out``, as timm's
@@ -66,21 +69,23 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import Callable, Sequence
+from typing import Callable
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
 from ..geometry import quat_normalize
-from . import register_model
+from . import configure, register_model, variant_row
 from .blocks import SqueezeExcitation
 
 __all__ = [
-    "CoAtNetCfg",
-    "TABLE1",
+    "CoAtNetConfig",
+    "CoAtNetVariant",
+    "PAPER",
     "TINY",
-    "resolve_cfg",
+    "VARIANTS",
+    "resolve_config",
     "MBConv",
     "RelativePositionBias",
     "RelativeAttention",
@@ -99,7 +104,7 @@ __all__ = [
 
 
 @dataclass(frozen=True)
-class CoAtNetCfg:
+class CoAtNetConfig:
     """One network size: L (``depths``) and D (``dims``) per stage S0-S4, and the block hyper-parameters.
 
     ``strides``: down-sampling factor of each stage (paper: 2 everywhere, output stride 32).
@@ -107,7 +112,6 @@ class CoAtNetCfg:
     ``expansion`` (MBConv r), ``kernel_size`` (depthwise k): Table 8 of CoHatNet varies them.
     """
 
-    name: str
     depths: tuple[int, int, int, int, int]
     dims: tuple[int, int, int, int, int]
     strides: tuple[int, int, int, int, int] = (2, 2, 2, 2, 2)
@@ -140,41 +144,62 @@ class CoAtNetCfg:
         return out
 
 
-#: Table 1 of CoHatNet (= CoAtNet-0 ... -4 of Dai et al., Table 3; CoAtNet's paper prints 1026 for
-#: CoAtNet-2's S4, a typo for 1024): L and D of S0 (stem), S1, S2 (MBConv), S3, S4 (attention).
-TABLE1 = {
-    0: CoAtNetCfg("0", (2, 2, 3, 5, 2), (64, 96, 192, 384, 768)),
-    1: CoAtNetCfg("1", (2, 2, 6, 14, 2), (64, 96, 192, 384, 768)),
-    2: CoAtNetCfg("2", (2, 2, 6, 14, 2), (128, 128, 256, 512, 1024)),
-    3: CoAtNetCfg("3", (2, 2, 6, 14, 2), (192, 192, 384, 768, 1536)),
-    4: CoAtNetCfg("4", (2, 2, 12, 28, 2), (192, 192, 384, 768, 1536)),
-}
+#: CoAtNet-0 at CoHatNet's 256 px (row "0" of :data:`VARIANTS`)
+PAPER = CoAtNetConfig((2, 2, 3, 5, 2), (64, 96, 192, 384, 768))
 
 #: The CPU size the book trains at 64 px (our choice): one block per stage, a one-convolution
 #: stem, widths (8, 8, 16, 32, 64), head size 16 (so S3 has 2 heads, S4 4), and strides
 #: (2, 2, 2, 2, 1) that keep a 4x4 token grid in both attention stages (S4 does not
 #: down-sample). Chosen for cost: the first version, widths (16, 16, 32, 48, 96) and strides
 #: (2, 2, 2, 1, 2) (8x8 tokens in S3), cost about twice a PoseNet-tiny step; this one about one.
-TINY = CoAtNetCfg("tiny", (1, 1, 1, 1, 1), (8, 8, 16, 32, 64), strides=(2, 2, 2, 2, 1),
-                  dim_head=16, image_size=64)
+TINY = CoAtNetConfig((1, 1, 1, 1, 1), (8, 8, 16, 32, 64), strides=(2, 2, 2, 2, 1), dim_head=16, image_size=64)
 
 
-def resolve_cfg(size: str, variant=None, **overrides) -> CoAtNetCfg:
-    """The :class:`CoAtNetCfg` of ``size`` ("paper": row ``variant`` of :data:`TABLE1`, default 0;
-    "tiny": :data:`TINY`), with the non-``None`` ``overrides`` (e.g. ``expansion=2``, ``image_size=224``)."""
-    if size == "paper":
-        variant = 0 if variant is None else variant
-        if variant not in TABLE1:
-            raise ValueError(f"unknown variant {variant!r}; Table 1 has {sorted(TABLE1)}")
-        cfg = TABLE1[variant]
-    elif size == "tiny":
-        if variant is not None:
-            raise ValueError(f"variant={variant!r} selects a Table 1 row and needs size='paper'")
-        cfg = TINY
-    else:
+@dataclass(frozen=True)
+class CoAtNetVariant:
+    """A row of Table 1 of CoHatNet: L (``depths``) and D (``dims``) of S0..S4 at paper size, and
+    the tiny model's (``tiny_depths``, ``tiny_dims``; the rule is at :data:`VARIANTS`)."""
+
+    row: str
+    depths: tuple[int, int, int, int, int]
+    dims: tuple[int, int, int, int, int]
+    tiny_depths: tuple[int, int, int, int, int]
+    tiny_dims: tuple[int, int, int, int, int]
+
+    def config(self, size: str) -> CoAtNetConfig:
+        """The :class:`CoAtNetConfig` of this row at ``size``: :data:`PAPER` or :data:`TINY` with its L and D."""
+        if size == "paper":
+            return replace(PAPER, depths=self.depths, dims=self.dims)
+        if size == "tiny":
+            return replace(TINY, depths=self.tiny_depths, dims=self.tiny_dims)
         raise ValueError(f"unknown size {size!r}; use 'tiny' or 'paper'")
-    overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items() if v is not None}
-    return replace(cfg, **overrides) if overrides else cfg
+
+
+#: Table 1 of CoHatNet (= CoAtNet-0 ... -4 of Dai et al., Table 3; CoAtNet's paper prints 1026 for
+#: CoAtNet-2's S4, a typo for 1024): L and D of S0 (stem), S1, S2 (MBConv), S3, S4 (attention).
+#: The tiny columns (our rule, so that every row also builds on a CPU): :data:`TINY` scaled as
+#: row k scales row 0, ``L_s = max(1, round(L_ks / L_0s))`` blocks and ``D_s = TINY.dims[s] *
+#: D_ks / D_0s`` rounded to a multiple of 8 (S0-S2) or of the head size 16 (S3, S4).
+VARIANTS = {
+    "0": CoAtNetVariant("CoAtNet-0 / CoHatNet-0", (2, 2, 3, 5, 2), (64, 96, 192, 384, 768),
+                        (1, 1, 1, 1, 1), (8, 8, 16, 32, 64)),
+    "1": CoAtNetVariant("CoAtNet-1 / CoHatNet-1", (2, 2, 6, 14, 2), (64, 96, 192, 384, 768),
+                        (1, 1, 2, 3, 1), (8, 8, 16, 32, 64)),
+    "2": CoAtNetVariant("CoAtNet-2 / CoHatNet-2", (2, 2, 6, 14, 2), (128, 128, 256, 512, 1024),
+                        (1, 1, 2, 3, 1), (16, 8, 24, 48, 80)),
+    "3": CoAtNetVariant("CoAtNet-3 / CoHatNet-3", (2, 2, 6, 14, 2), (192, 192, 384, 768, 1536),
+                        (1, 1, 2, 3, 1), (24, 16, 32, 64, 128)),
+    "4": CoAtNetVariant("CoAtNet-4 / CoHatNet-4", (2, 2, 12, 28, 2), (192, 192, 384, 768, 1536),
+                        (1, 1, 4, 6, 1), (24, 16, 32, 64, 128)),
+}
+
+
+def resolve_config(size: str, variant: str = "0", family: str = "coatnet", **overrides) -> CoAtNetConfig:
+    """The :class:`CoAtNetConfig` of row ``variant`` of :data:`VARIANTS` at ``size`` (row ``"0"``:
+    :data:`PAPER` / :data:`TINY`), with the non-``None`` ``overrides`` (e.g. ``expansion=2``,
+    ``image_size=224``; fields of :class:`CoAtNetConfig`). ``family`` names the model in errors."""
+    cfg, _ = configure(variant_row(VARIANTS, variant, family).config(size), overrides, family)
+    return cfg
 
 
 # --------------------------------------------------------------------------- small helpers
@@ -466,7 +491,7 @@ class CodeHead(nn.Module):
 HEADS = {"fc": PoseFC, "code": CodeHead}
 
 #: ``make(in_channels, out_channels, stride, grid, cfg) -> nn.Module`` for the blocks of S3 and S4.
-BlockFactory = Callable[[int, int, int, tuple, CoAtNetCfg], nn.Module]
+BlockFactory = Callable[[int, int, int, tuple, CoAtNetConfig], nn.Module]
 
 
 def transformer_factory(rel_bias: bool = True) -> BlockFactory:
@@ -483,7 +508,7 @@ class CoAtNet(nn.Module):
     forward: images ``(B, in_channels, H, W)`` -> ``{"t": (B, 3), "q": (B, 4)}``, unit ``q``, ``w >= 0``.
     """
 
-    def __init__(self, cfg: CoAtNetCfg, in_channels: int = 3, attention_block: BlockFactory | None = None,
+    def __init__(self, cfg: CoAtNetConfig, in_channels: int = 3, attention_block: BlockFactory | None = None,
                  head: str = "fc", stride_at: str = "1x1"):
         super().__init__()
         if head not in HEADS:
@@ -535,18 +560,16 @@ class CoAtNet(nn.Module):
                 if isinstance(m, RelativeAttention) and m.last_attention is not None]
 
 
-@register_model("coatnet")
-def build_coatnet(size: str = "tiny", in_channels: int = 3, variant: int | None = None,
-                  head: str = "fc", rel_bias: bool = True, stride_at: str = "1x1",
-                  image_size: int | None = None, expansion: int | None = None, kernel_size: int | None = None,
-                  depths: Sequence[int] | None = None, dims: Sequence[int] | None = None,
-                  strides: Sequence[int] | None = None) -> CoAtNet:
+@register_model("coatnet", VARIANTS)
+def build_coatnet(size: str = "tiny", in_channels: int = 3, variant: str = "0", head: str = "fc",
+                  rel_bias: bool = True, stride_at: str = "1x1", **overrides) -> CoAtNet:
     """CoAtNet builder, registered as ``"coatnet"``.
 
-    size ``"paper"``: CoAtNet-``variant`` (row of :data:`TABLE1`, default 0) at ``image_size`` 256
-    (CoHatNet's input); size ``"tiny"``: :data:`TINY`. ``head``: ``"fc"`` (the paper's) or
-    ``"code"`` (:class:`CodeHead`); the other keywords override :class:`CoAtNetCfg` fields.
+    ``variant``: row ``"0"`` ... ``"4"`` of :data:`VARIANTS` (CoAtNet-k; default ``"0"``) at
+    ``size`` ``"paper"`` (256 px, CoHatNet's input) or ``"tiny"`` (:data:`TINY` scaled, 64 px).
+    ``head``: ``"fc"`` (the paper's) or ``"code"`` (:class:`CodeHead`); ``overrides``: fields of
+    :class:`CoAtNetConfig` (``image_size``, ``expansion``, ``kernel_size``, ``depths``, ``dims``,
+    ``strides``, ...).
     """
-    cfg = resolve_cfg(size, variant, image_size=image_size, expansion=expansion, kernel_size=kernel_size,
-                      depths=depths, dims=dims, strides=strides)
+    cfg = resolve_config(size, variant, **overrides)
     return CoAtNet(cfg, in_channels, transformer_factory(rel_bias), head, stride_at)

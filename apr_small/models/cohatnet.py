@@ -8,12 +8,13 @@ and Fig. 4): with ``X = reshape(F)`` the tokens of the input map ``F`` (``HW x C
   its own residual), ``Attention(Q, K, V) = softmax(Q K^T / sqrt(d_k)) V`` (Eq. 2);
 * ``F_hat = LN(F + Attention(Q, K, V))`` (Eq. 4, post-norm).
 
-Depth enters as a fourth input channel (early fusion, ``in_channels=4``). Table 1 of the paper
-gives L/D per stage for CoHatNet-0 ... -4 (:data:`apr_small.models.coatnet.TABLE1`):
-``build_model("cohatnet", "paper")`` is CoHatNet-0, ``variant=4`` CoHatNet-4.
+Depth enters as a fourth input channel (early fusion, ``in_channels=4``). The sizes and rows are
+CoAtNet's (:mod:`apr_small.models.coatnet`): :data:`PAPER` and :data:`TINY`, and Table 1 of the
+paper, L/D per stage for CoHatNet-0 ... -4, is :data:`VARIANTS`: ``build_model("cohatnet",
+"paper")`` is CoHatNet-0, ``variant="4"`` CoHatNet-4.
 
-Two versions of the hybrid block, ``hybrid=`` (presets in :data:`HYBRID`; each switch can be
-overridden by its own keyword):
+Two versions of the hybrid block, ``hybrid=`` (the rows of :data:`HYBRID`, :class:`HybridPreset`;
+each switch can be overridden by its own keyword):
 
 * ``"paper"`` (default): the text. Post-LN (Eq. 4), no FFN, no output projection ``W_O`` and no
   positional bias (Eq. 2 has neither), Q/K without bias (``Q = X W_Q``), ``D_out / 32`` heads of
@@ -43,15 +44,18 @@ at 256 px CoHatNet-0 has 23,063,143 parameters with ``hybrid="paper"`` and 40,85
 
 from __future__ import annotations
 
-from typing import Sequence
+from dataclasses import asdict, dataclass
 
 import torch
 import torch.nn as nn
 
 from . import register_model
 from .coatnet import (
+    PAPER,
+    TINY,
+    VARIANTS,
     CoAtNet,
-    CoAtNetCfg,
+    CoAtNetConfig,
     FeedForward,
     MBConv,
     RelativeAttention,
@@ -59,10 +63,11 @@ from .coatnet import (
     _map,
     _pool,
     _tokens,
-    resolve_cfg,
+    resolve_config,
 )
 
-__all__ = ["HYBRID", "HybridTransformerBlock", "hybrid_factory", "build_cohatnet", "DEPTH_SCALE_M", "rgbd_input"]
+__all__ = ["HYBRID", "HybridPreset", "HybridTransformerBlock", "PAPER", "TINY", "VARIANTS", "hybrid_factory",
+           "build_cohatnet", "DEPTH_SCALE_M", "rgbd_input"]
 
 #: The fixed divisor of the depth channel, in metres (our choice: the paper does not say how it
 #: scales depth). A fixed constant keeps the metric scale that a per-image normalisation would
@@ -89,12 +94,33 @@ def rgbd_input(batch: dict, depth_scale: float = DEPTH_SCALE_M) -> torch.Tensor:
                          f"{tuple(image.shape)} and {tuple(depth.shape)}")
     return torch.cat([image, depth.to(image.dtype) / depth_scale], dim=1)
 
-#: The two versions of the hybrid block (see the module docstring). ``heads=None``: ``D_out / dim_head``.
+@dataclass(frozen=True)
+class HybridPreset:
+    """One version of the hybrid block (a row of :data:`HYBRID`): the switches of
+    :class:`HybridTransformerBlock` (``heads=None``: ``D_out / dim_head``) and the network's
+    ``head`` (``"fc"``: :class:`~apr_small.models.coatnet.PoseFC`, ``"code"``:
+    :class:`~apr_small.models.coatnet.CodeHead`)."""
+
+    norm: str
+    heads: int | None
+    rel_bias: bool
+    out_proj: bool
+    ffn: bool
+    qk_bias: bool
+    head: str
+
+    def block_options(self) -> dict:
+        """The keyword arguments of :class:`HybridTransformerBlock` (every field but ``head``)."""
+        return {k: v for k, v in asdict(self).items() if k != "head"}
+
+
+#: The two versions of the hybrid block (see the module docstring): the text (Eqs. 2-4) and
+#: the authors' public code (Husseinhhameed/CoHAtNet, ``HTransformer``/``HAttention``)
 HYBRID = {
-    "paper": {"norm": "post", "heads": None, "rel_bias": False, "out_proj": False, "ffn": False,
-              "qk_bias": False, "head": "fc"},
-    "code": {"norm": "pre", "heads": 8, "rel_bias": True, "out_proj": True, "ffn": True,
-             "qk_bias": False, "head": "code"},
+    "paper": HybridPreset(norm="post", heads=None, rel_bias=False, out_proj=False, ffn=False, qk_bias=False,
+                          head="fc"),
+    "code": HybridPreset(norm="pre", heads=8, rel_bias=True, out_proj=True, ffn=True, qk_bias=False,
+                         head="code"),
 }
 
 
@@ -150,13 +176,13 @@ def hybrid_factory(hybrid: str = "paper", stride_at: str = "1x1", **overrides):
     of :data:`HYBRID` and the non-``None`` ``overrides`` (``norm``, ``heads``, ``rel_bias``, ...)."""
     if hybrid not in HYBRID:
         raise ValueError(f"unknown hybrid block {hybrid!r}; use one of {sorted(HYBRID)}")
-    opts = {k: v for k, v in HYBRID[hybrid].items() if k != "head"}
+    opts = HYBRID[hybrid].block_options()
     unknown = set(overrides) - set(opts)
     if unknown:
         raise ValueError(f"unknown hybrid-block options {sorted(unknown)}; known: {sorted(opts)}")
     opts.update({k: v for k, v in overrides.items() if v is not None})
 
-    def make(cin: int, cout: int, stride: int, grid: tuple, cfg: CoAtNetCfg) -> HybridTransformerBlock:
+    def make(cin: int, cout: int, stride: int, grid: tuple, cfg: CoAtNetConfig) -> HybridTransformerBlock:
         return HybridTransformerBlock(cin, cout, stride, grid, cfg.dim_head, ffn_ratio=cfg.ffn_ratio,
                                       expansion=cfg.expansion, kernel_size=cfg.kernel_size,
                                       se_ratio=cfg.se_ratio, stride_at=stride_at, **opts)
@@ -164,27 +190,24 @@ def hybrid_factory(hybrid: str = "paper", stride_at: str = "1x1", **overrides):
     return make
 
 
-@register_model("cohatnet")
-def build_cohatnet(size: str = "tiny", in_channels: int = 3, variant: int | None = None,
-                   hybrid: str = "paper", head: str | None = None, norm: str | None = None,
-                   heads: int | None = None, rel_bias: bool | None = None, out_proj: bool | None = None,
-                   ffn: bool | None = None, stride_at: str = "1x1", image_size: int | None = None,
-                   expansion: int | None = None, kernel_size: int | None = None,
-                   depths: Sequence[int] | None = None, dims: Sequence[int] | None = None,
-                   strides: Sequence[int] | None = None) -> CoAtNet:
+@register_model("cohatnet", VARIANTS)
+def build_cohatnet(size: str = "tiny", in_channels: int = 3, variant: str = "0", hybrid: str = "paper",
+                   head: str | None = None, norm: str | None = None, heads: int | None = None,
+                   rel_bias: bool | None = None, out_proj: bool | None = None, ffn: bool | None = None,
+                   stride_at: str = "1x1", **overrides) -> CoAtNet:
     """CoHatNet builder, registered as ``"cohatnet"``.
 
-    size ``"paper"``: CoHatNet-``variant`` (Table 1 row, default 0) at ``image_size`` 256 (Sec. 3.4);
-    ``"tiny"``: the CPU size of :data:`~apr_small.models.coatnet.TINY`. ``hybrid``: ``"paper"`` or
+    ``variant``: CoHatNet-k, row ``"0"`` ... ``"4"`` of :data:`VARIANTS` (Table 1; default ``"0"``) at
+    ``size`` ``"paper"`` (256 px, Sec. 3.4) or ``"tiny"`` (the CPU size of
+    :data:`~apr_small.models.coatnet.TINY`, scaled for rows 1-4). ``hybrid``: ``"paper"`` or
     ``"code"`` (:data:`HYBRID`); ``head`` defaults to the preset's (``"fc"`` / ``"code"``);
     ``norm``, ``heads``, ``rel_bias``, ``out_proj``, ``ffn`` override single switches of the
-    preset; the remaining keywords override :class:`~apr_small.models.coatnet.CoAtNetCfg` fields
-    (``expansion`` r and ``kernel_size`` k are Table 8's).
+    preset; ``overrides`` are fields of :class:`~apr_small.models.coatnet.CoAtNetConfig`
+    (``expansion`` r and ``kernel_size`` k are Table 8's; ``image_size``, ``dims``, ...).
     """
     if hybrid not in HYBRID:
         raise ValueError(f"unknown hybrid block {hybrid!r}; use one of {sorted(HYBRID)}")
-    cfg = resolve_cfg(size, variant, image_size=image_size, expansion=expansion, kernel_size=kernel_size,
-                      depths=depths, dims=dims, strides=strides)
+    cfg = resolve_config(size, variant, family="cohatnet", **overrides)
     make = hybrid_factory(hybrid, stride_at, norm=norm, heads=heads, rel_bias=rel_bias, out_proj=out_proj,
                           ffn=ffn)
-    return CoAtNet(cfg, in_channels, make, head or HYBRID[hybrid]["head"], stride_at)
+    return CoAtNet(cfg, in_channels, make, head or HYBRID[hybrid].head, stride_at)

@@ -59,14 +59,16 @@ concatenation is the sum of two half-convolutions, one of ``x_j`` and one of ``x
 ``f_upd(m_i, x_i) = ReLU(x_i + BN(conv(ReLU(BN(conv([m_i, x_i]))))))``, a BasicBlock whose
 first convolution also sees the message.
 
-Ablation switches (the review's RobotCar ablation, :data:`REVIEW_ABLATION`):
+Ablation switches (the review's RobotCar ablation, the rows of :data:`VARIANTS`,
+:class:`MVGNNVariant`, ``variant=``):
 
 * ``mp_layers``: the number of MP layers, 1 to 4;
 * ``messages="conv"`` (default) or ``"vector"``: f_msg and f_upd become MLPs on feature
   *vectors*: each node map is globally average-pooled to a C-vector first and every
   convolution is 1x1 (a fully connected layer on a 1 x 1 map; batch norm on a vector);
 * the graph loss on or off: :class:`MVGNNLoss` with ``graph=False`` keeps only the node
-  term.
+  term (a row's ``graph_loss``: the loss is not part of the model, so a row's model and its
+  loss are built apart, ``MVGNNLoss(graph=row.graph_loss)``).
 
 The forward returns ``{"t": (B, N, 3), "q": (B, N, 4), "log_q": (B, N, 3),
 "edges": (B, E, 2), "edges_per_layer": [(B, E_l, 2)], "attention": [(B, N, N)],
@@ -82,7 +84,7 @@ hand formula in ``tests/test_mvgnn.py``): backbone 8,170,304 + 4 x 3,540,480 (MP
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 
 import torch
 import torch.nn as nn
@@ -90,11 +92,11 @@ import torch.nn.functional as F
 
 from ..geometry import quat_canonical, quat_exp, quat_log
 from ..losses import SequenceLoss, graph_loss
-from . import register_model
+from . import configure, register_model, variant_row
 from .backbones import ResNet, resnet34, resnet_tiny
 
-__all__ = ["MVGNN", "MVGNNConfig", "MVGNNLoss", "MessagePassing", "ResNetStride16", "PAPER", "TINY",
-           "MESSAGES", "REVIEW_ABLATION", "view_attention", "view_similarity", "kept_edge_count",
+__all__ = ["MVGNN", "MVGNNConfig", "MVGNNVariant", "MVGNNLoss", "MessagePassing", "ResNetStride16", "PAPER", "TINY",
+           "MESSAGES", "VARIANTS", "view_attention", "view_similarity", "kept_edge_count",
            "edge_pooling", "full_graph", "build_mvgnn"]
 
 MESSAGES = ("conv", "vector")
@@ -123,18 +125,35 @@ PAPER = MVGNNConfig(backbone="resnet34", width=64, mp_layers=4, edge_keep_ratio=
 #: 2 MP layers (speed; the chapter sweeps 1-4), dropout 0.1 (PoseNet tiny's).
 TINY = MVGNNConfig(backbone="resnet_tiny", width=16, mp_layers=2, edge_keep_ratio=0.75, dropout=0.1)
 
-#: The review's RobotCar ablation (LOOP1, mean error in metres / degrees, 8 views): each row
-#: names the builder keywords and the loss switch that reproduce it at our scale.
-REVIEW_ABLATION = (
-    {"row": "1 MP layer", "model": {"mp_layers": 1}, "graph_loss": True, "loop1": (9.07, 3.15)},
-    {"row": "2 MP layers", "model": {"mp_layers": 2}, "graph_loss": True, "loop1": (8.49, 3.11)},
-    {"row": "3 MP layers", "model": {"mp_layers": 3}, "graph_loss": True, "loop1": (8.46, 3.02)},
-    {"row": "4 MP layers", "model": {"mp_layers": 4}, "graph_loss": True, "loop1": (7.76, 2.54)},
-    {"row": "without graph loss (1 MP layer)", "model": {"mp_layers": 1}, "graph_loss": False,
-     "loop1": (10.60, 4.54)},
-    {"row": "vector-MLP messages (1 MP layer, no graph loss)", "model": {"mp_layers": 1, "messages": "vector"},
-     "graph_loss": False, "loop1": (23.43, 9.75)},
-)
+@dataclass(frozen=True)
+class MVGNNVariant:
+    """A row of the review's RobotCar ablation: the model's ``mp_layers`` and ``messages``, whether
+    the loss has the graph term (``graph_loss``, for :class:`MVGNNLoss`), and the review's LOOP1
+    mean errors ``loop1`` (m, deg; 8 views)."""
+
+    row: str
+    mp_layers: int
+    messages: str
+    graph_loss: bool
+    loop1: tuple[float, float]
+
+    def model_options(self) -> dict:
+        """The fields of :class:`MVGNNConfig` this row sets."""
+        return {"mp_layers": self.mp_layers, "messages": self.messages}
+
+
+#: The review's RobotCar ablation (LOOP1, mean error in metres / degrees, 8 views), in its order.
+#: ``variant=None`` (the builder's default) is the size's own configuration: :data:`PAPER` is
+#: row "mp4"'s model, :data:`TINY` row "mp2"'s.
+VARIANTS = {
+    "mp1": MVGNNVariant("1 MP layer", 1, "conv", True, (9.07, 3.15)),
+    "mp2": MVGNNVariant("2 MP layers", 2, "conv", True, (8.49, 3.11)),
+    "mp3": MVGNNVariant("3 MP layers", 3, "conv", True, (8.46, 3.02)),
+    "mp4": MVGNNVariant("4 MP layers", 4, "conv", True, (7.76, 2.54)),
+    "mp1_nograph": MVGNNVariant("without graph loss (1 MP layer)", 1, "conv", False, (10.60, 4.54)),
+    "mp1_vector": MVGNNVariant("vector-MLP messages (1 MP layer, no graph loss)", 1, "vector", False,
+                               (23.43, 9.75)),
+}
 
 
 # ----------------------------------------------------------------------------- graph pieces
@@ -448,16 +467,17 @@ class MVGNNLoss(SequenceLoss):
 # ----------------------------------------------------------------------------- builder
 
 
-@register_model("mvgnn")
-def build_mvgnn(size: str = "tiny", in_channels: int = 3, **overrides) -> MVGNN:
-    """MV-GNN builder, registered as ``"mvgnn"``: ``build_model("mvgnn", size, mp_layers=..., ...)``.
+@register_model("mvgnn", VARIANTS)
+def build_mvgnn(size: str = "tiny", in_channels: int = 3, variant: str | None = None, **overrides) -> MVGNN:
+    """MV-GNN builder, registered as ``"mvgnn"``: ``build_model("mvgnn", size, variant=..., mp_layers=...)``.
 
-    ``size``: ``"paper"`` (:data:`PAPER`) or ``"tiny"`` (:data:`TINY`); any field of
-    :class:`MVGNNConfig` can be overridden by keyword (``mp_layers``, ``messages``,
-    ``edge_keep_ratio``, ``dropout``, ``width``, ``n_views``, ``backbone``).
+    ``size``: ``"paper"`` (:data:`PAPER`) or ``"tiny"`` (:data:`TINY`); ``variant``: a row of
+    :data:`VARIANTS` (sets ``mp_layers`` and ``messages``; ``None``: the size's own); any field
+    of :class:`MVGNNConfig` can be overridden by keyword (``mp_layers``, ``messages``,
+    ``edge_keep_ratio``, ``dropout``, ``width``, ``n_views``, ``backbone``), over the row's.
     """
     base = PAPER if size == "paper" else TINY
-    unknown = sorted(set(overrides) - set(asdict(base)))
-    if unknown:
-        raise ValueError(f"unknown MV-GNN option(s) {unknown}; use fields of MVGNNConfig: {sorted(asdict(base))}")
-    return MVGNN(replace(base, **overrides), in_channels=in_channels)
+    if variant is not None:
+        base = replace(base, **variant_row(VARIANTS, variant, "mvgnn").model_options())
+    cfg, _ = configure(base, overrides, "mvgnn")
+    return MVGNN(cfg, in_channels=in_channels)

@@ -3,22 +3,57 @@
 backbone -> global average pool -> FC (2048 in the paper size) -> ReLU -> dropout
 -> two heads: translation (3) and quaternion (4, normalised to unit length, ``w >= 0``).
 
-``size="paper"``: ResNet-34, FC 2048, dropout 0.5 (geomapnet's PoseNet; 22,349,639
-parameters with the 4-d quaternion head). ``size="tiny"``: :func:`resnet_tiny`
-(one BasicBlock per stage, widths 16-32-64-128), FC 256, dropout 0.1.
+``size="paper"`` (:data:`PAPER`): ResNet-34, FC 2048, dropout 0.5 (geomapnet's PoseNet;
+22,349,639 parameters with the 4-d quaternion head). ``size="tiny"`` (:data:`TINY`):
+:func:`resnet_tiny` (one BasicBlock per stage, widths 16-32-64-128), FC 256, dropout 0.1.
+
+PoseNet has no ablation: :data:`VARIANTS` holds its one row, ``"resnet34"`` (the default).
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
 from ..geometry import quat_normalize
-from . import register_model
+from . import configure, register_model, variant_row
 from .backbones import resnet34, resnet_tiny
 
-__all__ = ["PoseNet", "PoseHead", "build_posenet"]
+__all__ = ["PoseNet", "PoseHead", "PoseNetConfig", "PoseNetVariant", "PAPER", "TINY", "VARIANTS", "build_posenet"]
+
+_BACKBONES = {"resnet34": resnet34, "resnet_tiny": resnet_tiny}
+
+
+@dataclass(frozen=True)
+class PoseNetConfig:
+    """One size of PoseNet: ``backbone`` (``"resnet34"`` or ``"resnet_tiny"``) of stage-1 ``width``,
+    the head's hidden width ``feat_dim`` and its ``dropout``."""
+
+    backbone: str
+    width: int
+    feat_dim: int
+    dropout: float
+
+
+#: geomapnet's PoseNet (Brahmbhatt et al. 2018): ResNet-34, FC 2048, dropout 0.5
+PAPER = PoseNetConfig("resnet34", 64, 2048, 0.5)
+#: the CPU model of the book (our choice)
+TINY = PoseNetConfig("resnet_tiny", 16, 256, 0.1)
+
+
+@dataclass(frozen=True)
+class PoseNetVariant:
+    """A row of :data:`VARIANTS`: ``row`` names the network it builds (PoseNet has no ablation table)."""
+
+    row: str
+
+
+#: PoseNet's one variant: Kendall et al. (2015) used GoogLeNet; the course's PoseNet is the
+#: ResNet-34 one of geomapnet (the tiny size shrinks the ResNet, see :data:`TINY`)
+VARIANTS = {"resnet34": PoseNetVariant("PoseNet with a ResNet-34 backbone (geomapnet)")}
 
 
 class PoseHead(nn.Module):
@@ -70,12 +105,16 @@ class PoseNet(nn.Module):
         return self.head(self.backbone(x))
 
 
-@register_model("posenet")
-def build_posenet(size: str = "tiny", in_channels: int = 3, feat_dim: int | None = None,
-                  dropout: float | None = None, width: int | None = None) -> PoseNet:
-    """PoseNet builder; see the module docstring for the two sizes."""
-    if size == "paper":
-        backbone = resnet34(in_channels=in_channels, width=width or 64)
-        return PoseNet(backbone, feat_dim or 2048, 0.5 if dropout is None else dropout)
-    backbone = resnet_tiny(in_channels=in_channels, width=width or 16)
-    return PoseNet(backbone, feat_dim or 256, 0.1 if dropout is None else dropout)
+@register_model("posenet", VARIANTS)
+def build_posenet(size: str = "tiny", in_channels: int = 3, variant: str = "resnet34",
+                  **overrides) -> PoseNet:
+    """PoseNet builder: ``size`` ``"paper"`` (:data:`PAPER`) or ``"tiny"`` (:data:`TINY`).
+
+    ``variant``: ``"resnet34"``, the one row of :data:`VARIANTS`. ``overrides``: fields of
+    :class:`PoseNetConfig` (``width``, ``feat_dim``, ``dropout``, ``backbone``); ``None`` keeps the size's.
+    """
+    variant_row(VARIANTS, variant, "posenet")
+    cfg, _ = configure(PAPER if size == "paper" else TINY, overrides, "posenet")
+    if cfg.backbone not in _BACKBONES:
+        raise ValueError(f"unknown PoseNet backbone {cfg.backbone!r}; use one of {sorted(_BACKBONES)}")
+    return PoseNet(_BACKBONES[cfg.backbone](in_channels=in_channels, width=cfg.width), cfg.feat_dim, cfg.dropout)

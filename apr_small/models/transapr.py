@@ -32,7 +32,8 @@ and unit ``q`` ``(B, T, 4)`` (``w >= 0``), one pose per frame. The network (Fig.
 Ablation switches (Table V), constructor arguments named after the paper's modules:
 ``spatial`` (the spatial-wise module), ``temporal`` (the temporal-wise module),
 ``multi_scale`` and ``multi_level`` (the two halves of the HFA block); :data:`VARIANTS`
-holds the seven rows (a)-(g) with the paper's numbers, ``variant=`` picks one.
+holds the seven rows (a)-(g) with the paper's numbers (:class:`TransAPRVariant`), ``variant=``
+picks one (default ``"full"``, row (g)).
 
 Choices the paper leaves open (ours, each a keyword argument or a constant):
 
@@ -68,7 +69,6 @@ apr_small.models.transapr``); 61,679,942 (tested), 37.8 M of it in the two encod
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import torch
@@ -76,12 +76,12 @@ import torch.nn as nn
 
 from ..geometry import quat_exp
 from ..losses import SequenceLoss
-from . import count_parameters, register_model
+from . import configure, count_parameters, register_model, variant_row
 from .backbones import ResNet, resnet34, resnet_tiny
 from .canet import _unstride_last_stage
 from .transformer import TransformerEncoder, sine_encoding_1d, sine_encoding_2d
 
-__all__ = ["TransAPR", "TransAPRConfig", "SpatialModule", "TemporalModule", "HFAHead", "MLP", "Variant",
+__all__ = ["TransAPR", "TransAPRConfig", "SpatialModule", "TemporalModule", "HFAHead", "MLP", "TransAPRVariant",
            "VARIANTS", "PAPER", "TINY", "PAPER_LOSS_INIT", "transapr_loss", "parameter_breakdown",
            "format_breakdown", "build_transapr"]
 
@@ -116,7 +116,7 @@ TINY = TransAPRConfig("resnet_tiny", 16, 1, d=64, layers=3, heads=4, ffn=128, dr
 
 
 @dataclass(frozen=True)
-class Variant:
+class TransAPRVariant:
     """A row of Table V: which modules are on, and the paper's result (RobotCar, mean m / deg
     averaged over the scenes)."""
 
@@ -129,18 +129,19 @@ class Variant:
     paper_deg: float
 
     def switches(self) -> dict:
+        """The switches of :class:`TransAPR` this row sets."""
         return {k: getattr(self, k) for k in ("spatial", "temporal", "multi_scale", "multi_level")}
 
 
 #: Table V of the paper, rows (a)-(g)
 VARIANTS = {
-    "none": Variant("a", False, False, False, False, 33.00, 9.54),
-    "spatial": Variant("b", True, False, False, False, 22.89, 8.15),
-    "temporal": Variant("c", False, True, False, False, 18.52, 7.15),
-    "spatial_temporal": Variant("d", True, True, False, False, 15.19, 5.92),
-    "multi_scale": Variant("e", True, True, True, False, 15.01, 4.32),
-    "multi_level": Variant("f", True, True, False, True, 14.25, 5.19),
-    "full": Variant("g", True, True, True, True, 14.05, 4.08),
+    "none": TransAPRVariant("a", False, False, False, False, 33.00, 9.54),
+    "spatial": TransAPRVariant("b", True, False, False, False, 22.89, 8.15),
+    "temporal": TransAPRVariant("c", False, True, False, False, 18.52, 7.15),
+    "spatial_temporal": TransAPRVariant("d", True, True, False, False, 15.19, 5.92),
+    "multi_scale": TransAPRVariant("e", True, True, True, False, 15.01, 4.32),
+    "multi_level": TransAPRVariant("f", True, True, False, True, 14.25, 5.19),
+    "full": TransAPRVariant("g", True, True, True, True, 14.05, 4.08),
 }
 
 #: Sec. IV-A: "beta and gamma are set to 0 and 3 for initialization" (reference code: 0 and -3)
@@ -387,7 +388,7 @@ _SWITCHES = ("spatial", "temporal", "multi_scale", "multi_level", "spatial_encod
              "norm_first")
 
 
-@register_model("transapr")
+@register_model("transapr", VARIANTS)
 def build_transapr(size: str = "tiny", in_channels: int = 3, variant: str = "full", **overrides) -> TransAPR:
     """TransAPR builder: ``build_model("transapr", size, variant=..., **overrides)``.
 
@@ -397,17 +398,9 @@ def build_transapr(size: str = "tiny", in_channels: int = 3, variant: str = "ful
     :class:`TransAPR` (``spatial``, ``temporal_encoding``, ``norm_first``...), which win over
     the variant's.
     """
-    if variant not in VARIANTS:
-        raise ValueError(f"unknown TransAPR variant {variant!r}; use one of {tuple(VARIANTS)}")
-    fields = {f.name for f in dataclasses.fields(TransAPRConfig)}
-    unknown = set(overrides) - fields - set(_SWITCHES)
-    if unknown:
-        raise ValueError(f"unknown TransAPR option(s) {sorted(unknown)}; config fields: {sorted(fields)}, "
-                         f"switches: {list(_SWITCHES)}")
-    cfg = dataclasses.replace(PAPER if size == "paper" else TINY, **{k: v for k, v in overrides.items() if k in fields})
-    switches = VARIANTS[variant].switches()
-    switches.update({k: v for k, v in overrides.items() if k in _SWITCHES})
-    return TransAPR(cfg, in_channels, **switches)
+    row = variant_row(VARIANTS, variant, "transapr")
+    cfg, switched = configure(PAPER if size == "paper" else TINY, overrides, "transapr", _SWITCHES)
+    return TransAPR(cfg, in_channels, **{**row.switches(), **switched})
 
 
 if __name__ == "__main__":  # python -m apr_small.models.transapr: the paper-size breakdown

@@ -17,9 +17,10 @@ The model of "An efficient indoor localization based on deep attention learning 
   ``beta``). The paper does not give its ``beta`` (:data:`PAPER_BETA` is ``None``);
   :func:`beta_from_spread` picks one with PoseNet's rule of thumb.
 
-Ablation switches (the paper's Table 3): ``variant="baseline"`` (VGG + regressor),
-``"attention"`` (+ channel attention), ``"attention_spm"`` (+ attention + SPM, the full
-model, default).
+Ablation switches (the paper's Table 3), the rows of :data:`VARIANTS`
+(:class:`VGGCASPMVariant`, with the paper's errors): ``variant="baseline"`` (VGG +
+regressor), ``"attention"`` (+ channel attention), ``"attention_spm"`` (+ attention + SPM,
+the full model, default).
 
 Interpretation choices (the paper's Fig. 2 with the layer sizes is not in the text):
 
@@ -63,6 +64,7 @@ rate-8 and rate-12 branches falls in the zero padding (the chapter measures this
 from __future__ import annotations
 
 import functools
+from dataclasses import asdict, dataclass
 
 import torch
 import torch.nn as nn
@@ -70,24 +72,51 @@ import torch.nn.functional as F
 
 from ..geometry import quat_normalize
 from ..losses import posenet_loss
-from . import register_model
+from . import configure, register_model, variant_row
 from .backbones import VGG16Features
 from .blocks import ScalePyramidModule, VGGChannelAttention
 
-__all__ = ["VGGCASPM", "VARIANTS", "PAPER", "TINY", "PAPER_BETA", "PAPER_INPUT_SIZE",
-           "vgg_ca_spm_loss", "beta_from_spread", "build_vgg_ca_spm"]
+__all__ = ["VGGCASPM", "VGGCASPMConfig", "VGGCASPMVariant", "VARIANTS", "PAPER", "TINY", "PAPER_BETA",
+           "PAPER_INPUT_SIZE", "vgg_ca_spm_loss", "beta_from_spread", "build_vgg_ca_spm"]
 
-#: Table 3 of the paper: which modules each ablation variant has
-VARIANTS = {
-    "baseline": {"attention": False, "spm": False},
-    "attention": {"attention": True, "spm": False},
-    "attention_spm": {"attention": True, "spm": True},
-}
+
+@dataclass(frozen=True)
+class VGGCASPMConfig:
+    """One size of VGG-CA-SPM: the VGG encoder's ``vgg_width`` (conv1_1 width; 64 is VGG-16) and
+    ``batch_norm``, the SPM's ``spm_channels`` per branch and dilation ``rates``, the three 1x1
+    convolutions' widths ``reduce``, and how ``alpha`` of Eq. (2) is computed."""
+
+    vgg_width: int
+    spm_channels: int
+    reduce: tuple[int, int, int]
+    batch_norm: bool
+    rates: tuple[int, ...] = (2, 4, 8, 12)
+    alpha: str = "conv"
+
 
 #: widths of the paper-size network
-PAPER = {"vgg_width": 64, "spm_channels": 512, "reduce": (512, 256, 128), "batch_norm": False}
+PAPER = VGGCASPMConfig(vgg_width=64, spm_channels=512, reduce=(512, 256, 128), batch_norm=False)
 #: widths of the CPU network of the book
-TINY = {"vgg_width": 4, "spm_channels": 32, "reduce": (64, 32, 32), "batch_norm": True}
+TINY = VGGCASPMConfig(vgg_width=4, spm_channels=32, reduce=(64, 32, 32), batch_norm=True)
+
+
+@dataclass(frozen=True)
+class VGGCASPMVariant:
+    """A row of Table 3 of the paper: which modules the model has, and the paper's Office errors
+    (7-Scenes; m, deg; the paper calls them "MSE")."""
+
+    row: str
+    attention: bool
+    spm: bool
+    paper_office: tuple[float, float]
+
+
+#: Table 3 of the paper ("Ablation experiments on four scenes from the 7-Scenes dataset"), in its order
+VARIANTS = {
+    "baseline": VGGCASPMVariant("VGG + regressor", False, False, (0.341, 3.87)),
+    "attention": VGGCASPMVariant("+ attention", True, False, (0.18, 0.89)),
+    "attention_spm": VGGCASPMVariant("+ attention + SPM", True, True, (0.15, 0.23)),
+}
 
 #: the paper does not report the beta of Eq. (3)
 PAPER_BETA = None
@@ -114,18 +143,16 @@ class VGGCASPM(nn.Module):
                  reduce=(512, 256, 128), variant: str = "attention_spm", rates=(2, 4, 8, 12),
                  alpha: str = "conv", batch_norm: bool = False):
         super().__init__()
-        if variant not in VARIANTS:
-            raise ValueError(f"unknown variant {variant!r}; use one of {tuple(VARIANTS)}")
+        opts = variant_row(VARIANTS, variant, "vgg_ca_spm")
         reduce = tuple(int(r) for r in reduce)
         if len(reduce) != 3 or min(reduce) < 1:
             raise ValueError(f"reduce must be three positive widths (three 1x1 convs), got {reduce}")
         self.variant = variant
-        opts = VARIANTS[variant]
         self.backbone = VGG16Features(in_channels=in_channels, n_convs=10, width=vgg_width,
                                       batch_norm=batch_norm)
         c = self.backbone.out_channels
-        self.attention = VGGChannelAttention(c, alpha=alpha) if opts["attention"] else None
-        self.spm = ScalePyramidModule(c, rates=rates, branch_channels=spm_channels) if opts["spm"] else None
+        self.attention = VGGChannelAttention(c, alpha=alpha) if opts.attention else None
+        self.spm = ScalePyramidModule(c, rates=rates, branch_channels=spm_channels) if opts.spm else None
         if self.spm is not None:
             c = self.spm.out_channels
         layers: list[nn.Module] = []
@@ -208,15 +235,14 @@ def beta_from_spread(t: torch.Tensor, q: torch.Tensor, digits: int = 2) -> float
     return float(f"{float(spread_t / spread_q):.{digits}g}")
 
 
-@register_model("vgg_ca_spm")
+@register_model("vgg_ca_spm", VARIANTS)
 def build_vgg_ca_spm(size: str = "tiny", in_channels: int = 3, variant: str = "attention_spm",
                      **overrides) -> VGGCASPM:
     """VGG-CA-SPM builder: ``size`` ``"paper"`` (:data:`PAPER` widths) or ``"tiny"`` (:data:`TINY`).
 
-    ``variant``: ``"baseline"``, ``"attention"`` or ``"attention_spm"`` (Table 3);
-    ``overrides`` replace entries of the size's widths (``vgg_width``, ``spm_channels``,
-    ``reduce``) or pass ``rates``/``alpha`` to :class:`VGGCASPM`.
+    ``variant``: ``"baseline"``, ``"attention"`` or ``"attention_spm"`` (Table 3, :data:`VARIANTS`);
+    ``overrides`` replace fields of the size's :class:`VGGCASPMConfig` (``vgg_width``,
+    ``spm_channels``, ``reduce``, ``batch_norm``, ``rates``, ``alpha``).
     """
-    widths = dict(PAPER if size == "paper" else TINY)
-    widths.update(overrides)
-    return VGGCASPM(in_channels=in_channels, variant=variant, **widths)
+    cfg, _ = configure(PAPER if size == "paper" else TINY, overrides, "vgg_ca_spm")
+    return VGGCASPM(in_channels=in_channels, variant=variant, **asdict(cfg))
