@@ -56,7 +56,7 @@ sphinx:
     # book/api.md: the API reference, one page per module, generated from the docstrings
     - sphinx.ext.autodoc
     - sphinx.ext.autosummary
-    # code mentions in the chapters (`fit`, `experiments.standard_fit()`) link to the API reference
+    # code mentions in the chapters (`fit`, `protocols.standard_fit()`) link to the API reference
     - apr_small.booktools.sphinx.apilinks
   config:
     # autosummary writes the module pages into book/api/ (git-ignored) at each build, from

@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 
 import apr_small.train as train_module
-from apr_small.course import experiments
-from apr_small.course.cli import main
+from apr_small.course import experiments, protocols
+from apr_small.course.cli import main, plan
 from apr_small.data import SyntheticScene, export_7scenes, export_cambridge
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -31,7 +31,7 @@ def test_run_writes_metrics_refuses_a_rerun_and_resume_does_not_train(tmp_path, 
     n_test = len(experiments.scene_data("office")[1])
     assert r["metrics"]["n"] == n_test and len(r["metrics"]["t_err_m"]) == n_test
     assert r["metrics"]["median_t_m"] > 0 and "t_pred" not in r["metrics"]
-    assert r["args"]["epochs"] == 1 and r["args"]["batch_size"] == experiments.STANDARD_FIT["batch_size"]
+    assert r["args"]["epochs"] == 1 and r["args"]["batch_size"] == protocols.STANDARD_FIT["batch_size"]
     assert r["config"]["epochs_trained_now"] == 1 and r["train_s"] > 0
     ckpt = tmp_path / "checkpoints" / "posenet_office_seed0" / "last.pt"
     blob, record = ckpt.read_bytes(), (tmp_path / "posenet_office_seed0.json").read_bytes()
@@ -51,13 +51,48 @@ def test_run_writes_metrics_refuses_a_rerun_and_resume_does_not_train(tmp_path, 
 
 
 def test_defaults_are_the_books_baseline_run(tmp_path):
-    """Without --epochs/--lr/--batch-size the command trains experiments.baseline's run: same numbers."""
+    """Without --epochs/--lr/--batch-size the command trains experiments.baseline's run: same numbers, same key."""
     assert run(tmp_path) == 0
     book = experiments.baseline("office")
     r = result(tmp_path)
     assert r["args"]["epochs"] == book.history.epochs
     assert r["metrics"]["t_err_m"] == book.metrics["t_err_m"]
     assert r["metrics"]["r_err_deg"] == book.metrics["r_err_deg"]
+    recorded = experiments.protocol_plan("posenet", "office").key
+    assert r["config"]["key"] == recorded == book.checkpoint_dir.name.rsplit("-", 1)[1]
+    assert r["config"]["protocol"] == "posenet"
+
+
+def test_overrides_make_another_run_key(tmp_path):
+    base = ["--model", "transapr", "--scene", "office", "--budget", "smoke", "--out", str(tmp_path)]
+    default = plan(base)
+    assert default.fit_kwargs["lr"] == protocols.PROTOCOLS["transapr"].lr == 1e-3  # chapter 11's rate, not 2e-3
+    assert not (tmp_path).exists() or not any(tmp_path.iterdir())  # plan() writes nothing
+    for extra in (["--lr", "2e-3"], ["--batch-size", "8"], ["--epochs", "1"], ["--seed", "1"]):
+        assert plan(base + extra).key != default.key, extra
+    assert plan(base + ["--run", "other_name"]).key == default.key  # the key says what is trained, not its name
+
+
+def test_variant_builds_another_member_of_the_family(tmp_path, capsys):
+    base = ["--model", "canet", "--scene", "office", "--budget", "smoke", "--no-progress", "--out", str(tmp_path)]
+    p = plan(base + ["--variant", "cam"])
+    assert p.name == "canet_cam_office_seed0" and p.model.variant == "cam"
+    assert p.config["n_params"] != plan(base).config["n_params"]
+    assert main(base + ["--variant", "no_such_variant"]) == 2
+    err = capsys.readouterr().err
+    assert "--variant no_such_variant" in err and "cam_dam" in err  # the known variants are named
+    assert not tmp_path.exists() or not any(tmp_path.iterdir())
+
+
+def test_rgbd_protocol_needs_depth(real_copies, tmp_path, capsys):
+    root, _ = real_copies
+    argv = ["--model", "cohatnet", "--cambridge", str(root / "cambridge"), "--scene", "ShopFacade", "--budget", "smoke",
+            "--out", str(tmp_path / "out")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "RGB-D" in err and "no depth" in err and not (tmp_path / "out").exists()
+    p = plan(["--model", "cohatnet", "--scene", "office", "--budget", "smoke", "--out", str(tmp_path)])
+    assert p.name == "cohatnet_rgbd_office_seed0" and p.model.in_channels == 4
 
 
 def test_an_interrupted_run_continues_with_resume(tmp_path, monkeypatch, capsys):
@@ -116,7 +151,9 @@ def test_sequence_and_multi_view_models_train_as_their_chapters(tmp_path, model,
     assert r["metrics"]["n"] == len(experiments.scene_data("office")[1])  # every test frame scored once
     assert sample in r["config"]["samples"]
     frames = 3 if model == "transapr" else 4
-    assert r["args"]["batch_size"] * frames <= experiments.STANDARD_FIT["batch_size"] + frames  # ~images per step
+    assert r["args"]["batch_size"] * frames <= protocols.STANDARD_FIT["batch_size"] + frames  # ~images per step
+    assert r["args"]["batch_size"] == protocols.PROTOCOLS[model].batch_size
+    assert r["args"]["lr"] == protocols.PROTOCOLS[model].lr
 
 
 def _errors():
@@ -159,8 +196,9 @@ def test_unwritable_out_is_refused_before_training(tmp_path, capsys):
 def test_help_states_the_protocol_defaults(capsys):
     assert main(["--help"]) == 0
     text = " ".join(capsys.readouterr().out.split())
-    assert f"protocol: {experiments.STANDARD_FIT['batch_size']} images" in text
-    assert f"protocol: {experiments.STANDARD_FIT['lr']:g}" in text and "book 1000" in text
+    assert f"protocol: {protocols.STANDARD_FIT['batch_size']} images" in text
+    assert f"protocol: {protocols.STANDARD_FIT['lr']:g}; transapr {protocols.PROTOCOLS['transapr'].lr:g}" in text
+    assert "book 1000" in text and "--variant" in text
 
 
 @pytest.mark.slow
@@ -175,7 +213,7 @@ def test_torchrun_two_processes_write_one_result_with_the_global_batch(tmp_path)
     r = result(tmp_path / "ddp")
     assert run(tmp_path / "one", "--epochs", "2") == 0
     single = result(tmp_path / "one")
-    batch = experiments.STANDARD_FIT["batch_size"]
+    batch = protocols.STANDARD_FIT["batch_size"]
     assert r["config"]["world_size"] == 2 and r["config"]["measured"]["batch_per_process"] == batch // 2
     assert single["config"]["measured"]["batch_per_process"] == batch
     assert r["config"]["measured"]["steps"] == single["config"]["measured"]["steps"]  # same global batch, same steps

@@ -25,6 +25,34 @@ def test_train_and_evaluate_records_and_reuses(tmp_path, monkeypatch):
     assert c.checkpoint_dir != a.checkpoint_dir
 
 
+def test_plan_run_describes_a_run_without_training(tmp_path, monkeypatch):
+    """plan_run seeds, builds and keys a run (nothing trained or written); train_and_evaluate trains
+    exactly that plan, in the checkpoint folder <run>-<key>."""
+    monkeypatch.setenv("APR_SMALL_HOME", str(tmp_path / "home"))
+    monkeypatch.setenv("APR_RESULTS_DIR", str(tmp_path / "results"))
+    train, test = PoseColourDataset(40, 32, seed=0), PoseColourDataset(16, 32, seed=1)
+    build = lambda: build_model("posenet", "tiny")  # noqa: E731
+    p = experiments.plan_run("exp_plan", build, train, test, steps=3, batch_size=16, lr=1e-3)
+    assert p.key == experiments.run_key(p.config) and len(p.key) == 12
+    assert (p.epochs, p.steps, p.fit_kwargs["max_steps"]) == (2, 3, 3)  # 2 steps an epoch: 2 epochs hold 3 steps
+    assert p.config["run"] == "exp_plan" and p.config["fit"]["lr"] == 1e-3 and "evaluate" not in p.config
+    assert not (tmp_path / "home" / "runs").exists()
+    same = experiments.plan_run("another_name", build, train, test, steps=3, batch_size=16, lr=1e-3)
+    assert same.key == p.key  # the key says what is trained, not what it is called
+    for kw in ({"seed": 1}, {"lr": 2e-3}, {"steps": 4}, {"hardware": {"device": "cuda:0", "world_size": 1}}):
+        args = dict({"steps": 3, "batch_size": 16, "lr": 1e-3}, **kw)
+        assert experiments.plan_run("exp_plan", build, train, test, **args).key != p.key, kw
+    r = experiments.train_and_evaluate("exp_plan", build, train, test, steps=3, batch_size=16, lr=1e-3)
+    assert r.checkpoint_dir.name == f"exp_plan-{p.key}"
+    assert results.load_result("exp_plan")["config"]["key"] == p.key
+    from apr_small.config import seed_everything
+
+    seed_everything(0)
+    fresh = build()  # the plan's model is the seeded initial model (train_plan trains it in place)
+    assert all(torch.equal(a, b) for a, b in zip(fresh.state_dict().values(), p.model.state_dict().values()))
+    assert p.metrics()["n"] == len(test)
+
+
 def test_a_reused_run_keeps_the_record_of_the_chapter_that_trained_it(tmp_path, monkeypatch):
     from apr_small.booktools.sphinx.runs import collect_runs
 
@@ -45,8 +73,10 @@ def test_a_reused_run_keeps_the_record_of_the_chapter_that_trained_it(tmp_path, 
 
 
 def test_code_version_is_stable():
-    assert experiments.code_version() == experiments.code_version()
-    assert len(experiments.code_version()) == 12
+    from apr_small.runspec import code_version
+
+    assert code_version() == code_version()
+    assert len(code_version()) == 12
 
 
 def test_test_split_does_not_depend_on_the_training_size():
@@ -59,7 +89,8 @@ def test_test_split_does_not_depend_on_the_training_size():
 
 
 def test_steps_are_whole_epochs_and_named_seeds():
-    from apr_small.course.experiments import seed_name, steps_to_epochs
+    from apr_small.course.experiments import seed_name
+    from apr_small.train.schedule import steps_to_epochs
 
     assert steps_to_epochs(1200, 4800, 32) == 8          # 150 steps per epoch
     assert steps_to_epochs(1000, 4800, 32) == 7          # rounded up: at least 1000 steps

@@ -131,7 +131,11 @@ def test_documented_names_adds_the_aliases_of_a_package_all(tmp_path, monkeypatc
 
 
 def test_keep_api_stubs_removes_only_the_stub_exclusions():
-    config = types.SimpleNamespace(apilinks_stub_dir="book/api",
+    config = types.SimpleNamespace(apilinks_stub_dir="book/api", apilinks_undocumented=["apr_small.booktools"],
+                                   autosummary_context={"other": 1},
                                    exclude_patterns=["_build", "book/api/apr_small.geometry.rst", "book/notes/x.md"])
     _keep_api_stubs(None, config)
-    assert config.exclude_patterns == ["_build", "book/notes/x.md"]
+    # the undocumented package's stubs (itself and its modules) stay out; the template is told
+    assert config.exclude_patterns == ["_build", "book/notes/x.md", "book/api/apr_small.booktools.rst",
+                                       "book/api/apr_small.booktools.*.rst"]
+    assert config.autosummary_context == {"other": 1, "undocumented": ["apr_small.booktools"]}

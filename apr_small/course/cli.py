@@ -13,14 +13,18 @@ It writes ``<out>/<run>.json`` (the :func:`apr_small.evaluate.evaluate` metrics 
 test split, the arguments, the training seconds, the history) and the checkpoints
 ``<out>/checkpoints/<run>/last.pt`` of :func:`apr_small.train.fit`.
 
-The protocol is the chapters' (our choices, stated in :mod:`apr_small.course.experiments`):
-:func:`~apr_small.course.experiments.standard_fit` (Adam, :data:`~apr_small.course.experiments.STANDARD_FIT`'s
-learning rate and batch, cosine decay, colour jitter) for
-:func:`~apr_small.course.experiments.standard_steps` optimisation steps exactly (the last epoch
-cut short, the cosine decaying per step), the last model evaluated. With the defaults, ``--model posenet --scene office``
-trains exactly the run of :func:`apr_small.course.experiments.baseline` and gives the same
-numbers. Sequence and multi-view models are trained as chapters 11 and 12 train them
-(:data:`SEQUENCE_PROTOCOL`, :data:`VIEW_PROTOCOL`).
+The protocol is the model family's row of :mod:`apr_small.course.protocols`, the one its
+chapter trains its headline run with (our choices, stated there): the row's samples (single
+images, TransAPR's centred windows, MV-GNN's groups of views), loss, learning rate, batch and
+input, on top of :func:`~apr_small.course.protocols.standard_fit` (Adam, cosine decay, colour
+jitter) for :func:`~apr_small.course.protocols.standard_steps` optimisation steps exactly (the
+last epoch cut short, the cosine decaying per step), the last model evaluated with the row's
+test protocol. ``--variant`` builds another variant of the family
+(``build_model(model, size, variant=...)``); ``--epochs``, ``--batch-size`` and ``--lr``
+override the row. With the defaults, ``--model F --scene office`` trains exactly the run of
+``apr_small.course.experiments.protocol_run(F, "office")`` and gives the same numbers: both
+record the same run key (:func:`apr_small.course.experiments.run_key`; :func:`plan` computes
+it without training).
 
 Under ``torchrun`` every process loads the data and :func:`~apr_small.train.fit` trains with
 DDP (gloo on the CPU, NCCL on GPUs); ``--batch-size`` stays the *global* batch (each of
@@ -33,22 +37,21 @@ return 2 before anything is written.
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import os
 import re
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
-__all__ = ["main", "build_parser", "SEQUENCE_PROTOCOL", "VIEW_PROTOCOL", "CliError"]
+if TYPE_CHECKING:
+    from .experiments import RunPlan
+    from .protocols import Protocol
 
-#: chapter 11's TransAPR protocol: centred windows of ``T`` frames ``skip`` apart; a training
-#: epoch holds the windows centred on every ``every``-th frame (``CentredWindows(every=...)``)
-SEQUENCE_PROTOCOL = {"T": 3, "skip": 2, "every": 5}
-#: chapter 12's MV-GNN protocol: disjoint random groups of the model's ``n_views`` frames within
-#: blocks of ``window`` consecutive frames, redrawn every epoch (``ViewGroupDataset``)
-VIEW_PROTOCOL = {"mode": "random", "window": 20}
+__all__ = ["main", "plan", "build_parser", "CliError"]
+
 SEVEN_SCENES = ("chess", "fire", "heads", "office", "pumpkin", "redkitchen", "stairs")
 CAMBRIDGE = ("GreatCourt", "KingsCollege", "OldHospital", "ShopFacade", "StMarysChurch", "Street")
 _RUN_NAME = re.compile(r"^[A-Za-z0-9_.\-]+$")
@@ -80,20 +83,25 @@ def _number(kind, minimum, strict: bool = False):
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``python -m apr_small.train`` (its ``--help`` lists every default)."""
-    from .experiments import STANDARD_FIT, default_image_size, standard_steps
+    from .experiments import default_image_size
+    from .protocols import standard_steps
     from ..models import list_models
 
     p = _Parser(prog="python -m apr_small.train",
                 description="Train one pose regressor on one scene with the book's protocol, evaluate it on the "
                             "test split, and write DIR/<run>.json. Under torchrun the same job runs data-parallel.",
-                epilog="Defaults marked (protocol) are those of apr_small.course.experiments, the runs every chapter "
-                       "trains; (budget) values follow APR_BUDGET or --budget (smoke / book / full). Exit "
+                epilog="Defaults marked (protocol) are those of the model's row in apr_small.course.protocols, the "
+                       "headline run its chapter trains; (budget) values follow APR_BUDGET or --budget "
+                       "(smoke / book / full). Exit "
                        "status: 0 done, 2 bad input (nothing written), 1 training diverged, 130 interrupted "
                        "(continue with --resume).")
     what = p.add_argument_group("what to train")
     what.add_argument("--model", required=True, help=f"a registered model: {', '.join(list_models())}")
     what.add_argument("--size", choices=("tiny", "paper"), default="tiny",
                       help="tiny: the CPU version the book trains; paper: the full-size network (default tiny)")
+    what.add_argument("--variant", metavar="NAME",
+                      help="a variant of the model's family, built as build_model(model, size, variant=NAME) "
+                           "(default: the one its chapter trains)")
     data = p.add_argument_group("data (a synthetic scene, or one of the real datasets)")
     data.add_argument("--scene", required=True,
                       help="a synthetic scene (office, fire, ...); with --seven-scenes or --cambridge a scene "
@@ -109,11 +117,10 @@ def build_parser() -> argparse.ArgumentParser:
                            f"{_per_budget(standard_steps)}, exactly: the last epoch is cut short)")
     fitg.add_argument("--batch-size", type=_number(int, 1),
                       help=f"global batch: images, windows (transapr) or view groups (mvgnn) per step "
-                           f"(protocol: {STANDARD_FIT['batch_size']} images; transapr "
-                           f"{_sequence_batch(SEQUENCE_PROTOCOL['T'])} windows of {SEQUENCE_PROTOCOL['T']}, mvgnn "
-                           f"{_sequence_batch(4, round_=False)} groups of 4)")
+                           f"(protocol: {_protocol_values(lambda r: f'{r.batch_size} {r.sampler.samples}')})")
     fitg.add_argument("--lr", type=_number(float, 0.0, strict=True),
-                      help=f"Adam learning rate, cosine decay to 1%% (protocol: {STANDARD_FIT['lr']:g})")
+                      help="Adam learning rate, cosine decay to 1%% "
+                           f"(protocol: {_protocol_values(lambda r: f'{r.lr:g}')})")
     fitg.add_argument("--seed", type=_number(int, 0), default=0, help="seed of every random source (0)")
     fitg.add_argument("--val-every", type=_number(int, 0), default=0, metavar="N",
                       help="also print the test split's median errors every N epochs (monitoring only: the "
@@ -121,12 +128,13 @@ def build_parser() -> argparse.ArgumentParser:
     fitg.add_argument("--device", default="cpu", choices=("cpu", "cuda"),
                       help="cpu or cuda (under torchrun, cuda:LOCAL_RANK); default cpu")
     fitg.add_argument("--budget", choices=("smoke", "book", "full"),
-                      help="sets APR_BUDGET for this run: data sizes and the default image size and length "
+                      help="the budget of this run: data sizes and the default image size and length "
                            "(default: the environment's APR_BUDGET, else book)")
     out = p.add_argument_group("output")
     out.add_argument("--out", required=True, type=Path, metavar="DIR",
                      help="receives DIR/<run>.json and the checkpoints DIR/checkpoints/<run>/")
-    out.add_argument("--run", help="run name (default <model>_<scene>_seed<S>)")
+    out.add_argument("--run", help="run name (default <run>[_<variant>]_<scene>_seed<S>, <run> the stem of the "
+                                   "chapter's runs: posenet_office_seed0, cohatnet_rgbd_office_seed0, ...)")
     out.add_argument("--resume", action="store_true",
                      help="continue an interrupted run from its checkpoint (a finished run is not trained "
                           "again: it is evaluated and its JSON rewritten)")
@@ -136,28 +144,23 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _per_budget(fn) -> str:
     """``"smoke A, book B, full C"``: what ``fn()`` returns under each budget (for ``--help``)."""
-    from ..config import BUDGETS
+    from ..config import BUDGETS, budget_scope
 
-    saved, parts = os.environ.get("APR_BUDGET"), []
-    try:
-        for name in BUDGETS:
-            os.environ["APR_BUDGET"] = name
+    parts = []
+    for name in BUDGETS:
+        with budget_scope(name):
             parts.append(f"{name} {fn()}")
-    finally:
-        if saved is None:
-            os.environ.pop("APR_BUDGET", None)
-        else:
-            os.environ["APR_BUDGET"] = saved
     return ", ".join(parts)
 
 
-def _sequence_batch(n: int, round_: bool = True) -> int:
-    """Samples of ``n`` frames per step that keep about :data:`STANDARD_FIT`'s images per step
-    (chapter 11 rounds, chapter 12 floors)."""
-    from .experiments import STANDARD_FIT
+def _protocol_values(value) -> str:
+    """``"A; transapr B, mvgnn C"``: ``value(row)`` of the standard protocol, then of every row that differs."""
+    from .protocols import PROTOCOLS
 
-    b = STANDARD_FIT["batch_size"]
-    return max(1, round(b / n) if round_ else b // n)
+    rows = list(PROTOCOLS.values())
+    common = value(rows[0])
+    others = [f"{r.family} {value(r)}" for r in rows[1:] if value(r) != common]
+    return common + (f"; {', '.join(others)}" if others else "")
 
 
 # ----------------------------------------------------------------------------- data
@@ -195,37 +198,6 @@ def _scene_splits(args, image_size: int):
                        "(for a real dataset pass --seven-scenes ROOT or --cambridge ROOT)")
     return [SyntheticScene(args.scene, split, image_size=image_size, **_split_kw(split, {}))
             for split in ("train", "test")]
-
-
-def _task(model, train, test, seed: int) -> dict:
-    """What a model family trains and is tested on, as its chapter does: the training samples,
-    ``val`` (what fit validates on), ``test`` and ``evaluate(model, test, input_fn=...)`` (the
-    metrics recorded), the loss and the protocol's batch."""
-    from ..evaluate import evaluate
-    from .experiments import STANDARD_FIT
-    from ..losses import HomoscedasticLoss
-
-    name = type(model).__name__
-    if name == "TransAPR":  # chapter 11: every test frame scored once, as the centre of its window
-        from ..data.samplers import CentredWindows, evaluate_centres
-        from ..models.transapr import transapr_loss
-
-        T, skip = SEQUENCE_PROTOCOL["T"], SEQUENCE_PROTOCOL["skip"]
-        return {"train": CentredWindows(train, T, skip, every=SEQUENCE_PROTOCOL["every"]),
-                "val": CentredWindows(test, T, skip), "test": test, "loss": transapr_loss(),
-                "evaluate": functools.partial(evaluate_centres, T=T, skip=skip), "batch": _sequence_batch(T),
-                "sample": f"centred windows of {T} frames, {skip} apart (chapter 11)"}
-    if name == "MVGNN":  # chapter 12: every test frame in exactly one group of views
-        from ..data.samplers import ViewGroupDataset
-        from ..models.mvgnn import MVGNNLoss
-
-        n = model.frames_per_sample
-        test_views = ViewGroupDataset(test, n_views=n, seed=0, **VIEW_PROTOCOL)
-        return {"train": ViewGroupDataset(train, n_views=n, seed=seed, **VIEW_PROTOCOL), "val": test_views,
-                "test": test_views, "loss": MVGNNLoss(graph=True), "evaluate": evaluate,
-                "batch": _sequence_batch(n, round_=False), "sample": f"groups of {n} views (chapter 12)"}
-    return {"train": train, "val": test, "test": test, "loss": HomoscedasticLoss(), "evaluate": evaluate,
-            "batch": STANDARD_FIT["batch_size"], "sample": "single images"}
 
 
 # ----------------------------------------------------------------------------- files
@@ -288,45 +260,30 @@ def _epoch_line(epoch: int, epochs: int, h) -> str:
     return " | ".join(parts)
 
 
-def _join_process_group(device) -> None:
-    """Create the process group here, not in :func:`~apr_small.train.fit`, so that it is never freed.
-
-    torch 2.13's gloo group joins its worker threads when it is freed, holding the GIL, while a
-    worker may still need the GIL to free the tensors of a finished collective: freed at the end
-    of ``fit`` (with its DDP wrapper), it deadlocked 3 of 6 two-process CPU runs on a busy 2-core
-    machine (both processes stuck in ``~ProcessGroupGloo``; a barrier before it did not help). A group that ``fit`` did not create is left alone, and :func:`main`
-    ends a distributed process with ``os._exit`` (after flushing), which frees nothing.
-    """
-    import torch.distributed as dist
-
-    if not dist.is_initialized():
-        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
-        _OWN_GROUP.append(True)
-
-
-_OWN_GROUP: list = []
-
-
 def main(argv: list[str] | None = None) -> int:
     """Run the command with ``argv`` (default ``sys.argv[1:]``); return the exit status.
 
-    Under ``torchrun`` (``WORLD_SIZE`` > 1) a process whose process group this command created
-    does not return: it flushes its output and ends with ``os._exit(status)``
-    (:func:`_join_process_group` says why)."""
-    saved_budget = os.environ.get("APR_BUDGET")
-    rank, world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
+    Under ``torchrun`` (``WORLD_SIZE`` > 1) the command creates the process group itself, before
+    :func:`~apr_small.train.fit`, so that it is never freed: torch 2.13's gloo group joins its
+    worker threads when it is freed, holding the GIL, while a worker may still need the GIL to
+    free the tensors of a finished collective; freed at the end of ``fit`` (with its DDP
+    wrapper), it deadlocked 3 of 6 two-process CPU runs on a busy 2-core machine (both processes
+    stuck in ``~ProcessGroupGloo``; a barrier before it did not help). ``fit`` leaves a group it
+    did not create alone, and a process whose group this command created does not return: it
+    flushes its output and ends with ``os._exit(status)``, which frees nothing."""
+    from ..config import dist_env
+    from ..train.distributed import group_exists
+
+    env = dist_env()
+    rank, world = env.rank, env.world_size
+    had_group = group_exists()
     try:
         code = _main(argv, rank, world)
     except CliError as err:
         prefix = f"rank {rank}: " if world > 1 and rank else ""
         print(f"python -m apr_small.train: error: {prefix}{err}", file=sys.stderr)
         code = EXIT_USAGE
-    finally:  # --budget holds for this call only (main may be called in-process, by tests)
-        if saved_budget is None:
-            os.environ.pop("APR_BUDGET", None)
-        else:
-            os.environ["APR_BUDGET"] = saved_budget
-    if _OWN_GROUP:
+    if world > 1 and not had_group and group_exists():  # _main created it: never free it (see above)
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(code)
@@ -338,20 +295,54 @@ def _main(argv, rank: int, world: int) -> int:
         args = build_parser().parse_args(argv)
     except SystemExit as done:  # --help
         return int(done.code or 0)
-    if args.budget:
-        os.environ["APR_BUDGET"] = args.budget
+    from ..config import budget_scope
 
+    with budget_scope(args.budget):  # --budget holds for this call only (tests call main in-process)
+        return _train(_prepare(args, world), rank, world)
+
+
+@dataclass
+class _Job:
+    """What one command trains: its arguments, the family's protocol row, the run's plan and files."""
+
+    args: argparse.Namespace
+    row: Protocol
+    plan: RunPlan
+    frames: Any        # the training split, single frames
+    test_frames: Any   # the test split, single frames
+    image_size: int
+    device: Any
+    json_path: Path
+    ckpt: Path
+
+
+def plan(argv: list[str]) -> RunPlan:
+    """What ``main(argv)`` would train, without training or writing anything: the run's
+    :class:`~apr_small.course.experiments.RunPlan` (seeded model, data, fit settings, config and
+    run key). Bad input raises :class:`CliError`."""
+    from ..config import budget_scope, dist_env
+
+    args = build_parser().parse_args(argv)
+    with budget_scope(args.budget):
+        return _prepare(args, dist_env().world_size).plan
+
+
+def _prepare(args, world: int) -> _Job:
+    """Check the input, load the data and plan the run of ``PROTOCOLS[args.model]`` (nothing written)."""
     import torch
 
-    from ..config import budget, seed_everything
-    from .experiments import _steps_per_epoch, code_version, default_image_size, standard_fit, standard_steps
-    from .experiments import steps_to_epochs
-    from ..models import build_model, list_models
-    from ..train import CheckpointError, TrainingDiverged, fit
+    from ..config import dist_env
+    from ..models import list_models
+    from .experiments import default_image_size, plan_run
+    from .protocols import PROTOCOLS
 
     if args.model not in list_models():
         raise CliError(f"unknown model {args.model!r}; models: {', '.join(list_models())}")
-    run = args.run or f"{args.model}_{args.scene}_seed{args.seed}"
+    if args.model not in PROTOCOLS:
+        raise CliError(f"model {args.model!r} has no training protocol; apr_small.course.protocols has rows for "
+                       f"{', '.join(PROTOCOLS)}")
+    row = PROTOCOLS[args.model]
+    run = args.run or f"{row.run}{'_' + args.variant if args.variant else ''}_{args.scene}_seed{args.seed}"
     if not _RUN_NAME.match(run):
         raise CliError(f"--run {run!r} may only use letters, digits, '_', '-' and '.'")
     device = torch.device(args.device)
@@ -360,59 +351,82 @@ def _main(argv, rank: int, world: int) -> int:
             raise CliError("--device cuda: no CUDA device is available to this PyTorch "
                            f"({torch.__version__}); use --device cpu")
         if world > 1:
-            device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+            device = torch.device("cuda", dist_env().local_rank)
             torch.cuda.set_device(device)
     json_path, ckpt = args.out / f"{run}.json", args.out / "checkpoints" / run
     _check_existing(json_path, ckpt, args.resume)
 
     image_size = args.image_size or default_image_size()
-    train_base, test_base = _scene_splits(args, image_size)
-    seed_everything(args.seed)  # as experiments.train_and_evaluate: the weights depend on the seed only
-    model = build_model(args.model, args.size)
-    task = _task(model, train_base, test_base, args.seed)
-    batch = args.batch_size or task["batch"]
-    if batch % world:
-        raise CliError(f"--batch-size {batch} is the global batch and must divide among the {world} processes "
-                       f"(each takes batch / {world}); pass a multiple of {world}")
-    n_train = len(task["train"])
-    max_steps = None if args.epochs else standard_steps()  # the protocol's exact steps, as in the book
-    epochs = args.epochs or steps_to_epochs(standard_steps(), n_train, batch)
-    if rank == 0:
-        _check_out(args.out)
-
-    kw = dict(standard_fit(), batch_size=batch)
+    frames, test_frames = _scene_splits(args, image_size)
+    if row.in_channels > 3 and "depth" not in frames[0]:
+        raise CliError(f"--model {args.model} trains on RGB-D images (its protocol, chapter {int(row.chapter)}), and "
+                       f"the {'Cambridge' if args.cambridge else 'chosen'} scene {args.scene!r} has no depth; use a "
+                       "synthetic scene or --seven-scenes")
+    kw = row.fit_kwargs()
+    if args.batch_size:
+        kw["batch_size"] = args.batch_size
     if args.lr is not None:
         kw["lr"] = args.lr
+    if kw["batch_size"] % world:
+        raise CliError(f"--batch-size {kw['batch_size']} is the global batch and must divide among the {world} "
+                       f"processes (each takes batch / {world}); pass a multiple of {world}")
+
+    def build():
+        try:
+            return row.build(args.size, args.variant)
+        except ValueError as err:  # an unknown variant: the registry names the known ones
+            raise CliError(f"--model {args.model} --variant {args.variant}: {err}") from None
+
+    hardware = {"device": str(device), "world_size": world} if device.type != "cpu" or world > 1 else None
+    plan_ = plan_run(run, build, row.sampler.train(frames, args.seed), row.sampler.test(test_frames),
+                     loss=row.loss(frames, variant=args.variant), seed=args.seed, epochs=args.epochs,
+                     steps=None if args.epochs else row.n_steps(), evaluate_fn=row.evaluate_fn, hardware=hardware,
+                     **kw)
+    return _Job(args, row, plan_, frames, test_frames, image_size, device, json_path, ckpt)
+
+
+def _train(job: _Job, rank: int, world: int) -> int:
+    """Train ``job.plan`` (DDP under torchrun), evaluate it on the test split, write ``<run>.json`` (rank 0)."""
+    from ..config import budget
+    from ..runspec import code_version
+    from ..train import CheckpointError, TrainingDiverged, fit, steps_per_epoch
+    from ..train.distributed import join_process_group
+
+    args, row, p, device = job.args, job.row, job.plan, job.device
+    batch, n_train = p.fit_kwargs["batch_size"], len(p.train_set)
+    if rank == 0:
+        _check_out(args.out)
     probe = _BatchProbe()
-    hook = model.register_forward_pre_hook(probe)
+    hook = p.model.register_forward_pre_hook(probe)
     say = print if rank == 0 else (lambda *a, **k: None)
-    n_params = sum(p.numel() for p in model.parameters())
-    say(f"{run}: {args.model} ({args.size}, {n_params:,} parameters) on {args.scene} "
-        f"({len(train_base)} training, {len(test_base)} test frames at {image_size} px; {task['sample']}), "
-        f"{epochs} epochs x {_plural(_steps_per_epoch(n_train, batch), 'step')}, batch {batch}"
-        + (f" = {world} x {batch // world}" if world > 1 else "") + f", {budget()} budget, {device}")
+    n_params = p.config["n_params"]
+    say(f"{p.name}: {args.model}{' ' + args.variant if args.variant else ''} ({args.size}, {n_params:,} parameters) "
+        f"on {args.scene} ({len(job.frames)} training, {len(job.test_frames)} test frames at {job.image_size} px; "
+        f"{row.sampler.describe()}), {p.epochs} epochs x {_plural(steps_per_epoch(n_train, batch), 'step')}, "
+        f"batch {batch}" + (f" = {world} x {batch // world}" if world > 1 else "")
+        + f", lr {p.fit_kwargs['lr']:g}, {budget()} budget, {device}; run key {p.key}")
 
     from tqdm.auto import tqdm
 
     def each_epoch(epoch, history):
         if rank == 0:
-            tqdm.write(_epoch_line(epoch, epochs, history))
+            tqdm.write(_epoch_line(epoch, p.epochs, history))
 
     if world > 1:
-        _join_process_group(device)
+        join_process_group(device)  # here, not in fit, so that it is never freed (main says why)
     start = time.perf_counter()
     try:
-        history = fit(model, task["train"], val_set=task["val"] if args.val_every else None, loss=task["loss"],
-                      epochs=epochs, seed=args.seed, checkpoint_dir=ckpt, resume=args.resume,
+        history = fit(p.model, p.train_set, val_set=row.sampler.val(job.test_frames) if args.val_every else None,
+                      loss=p.loss, epochs=p.epochs, seed=p.seed, checkpoint_dir=job.ckpt, resume=args.resume,
                       progress=not args.no_progress, device=device, val_every=max(1, args.val_every),
-                      callback=each_epoch, max_steps=max_steps, **kw)
+                      callback=each_epoch, **p.fit_kwargs)
     except CheckpointError as err:
         raise CliError(f"{err} From the command line: delete it, or pass another --run or --out.") from None
     except TrainingDiverged as err:
         print(f"python -m apr_small.train: {err}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print(f"\ninterrupted; the checkpoint of the last finished epoch is kept in {ckpt}: run the same "
+        print(f"\ninterrupted; the checkpoint of the last finished epoch is kept in {job.ckpt}: run the same "
               "command with --resume to continue", file=sys.stderr)
         return 130
     finally:
@@ -420,24 +434,30 @@ def _main(argv, rank: int, world: int) -> int:
     if rank != 0:
         return 0
     seconds = time.perf_counter() - start
-    metrics = task["evaluate"](model, task["test"], input_fn=lambda b: b["image"].to(device))
-    resumed = getattr(history, "resumed_at", 0)
+    model_input = row.input_fn or (lambda b: b["image"])
+    metrics = p.metrics(input_fn=lambda b: model_input(b).to(device))
+    resumed = history.resumed_at
+    kw = p.fit_kwargs
     arguments = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
-    arguments.update(run=run, image_size=image_size, epochs=epochs, batch_size=batch, lr=kw["lr"], budget=budget())
+    arguments.update(run=p.name, image_size=job.image_size, epochs=p.epochs, batch_size=batch, lr=kw["lr"],
+                     budget=budget())
     record = {
-        "name": run, "budget": budget(), "args": arguments,
+        "name": p.name, "budget": budget(), "args": arguments,
         "metrics": {k: v for k, v in metrics.items() if k not in ("t_pred", "q_pred")},
         "train_s": history.time_s[-1] if history.time_s else 0.0,
         "history": history.as_dict(),
-        "config": {"model": type(model).__name__, "n_params": n_params, "code": code_version(),
-                   "fit": {k: v for k, v in kw.items() if k != "augment"}, "augment": type(kw["augment"]).__name__,
-                   "samples": task["sample"], "n_train": n_train, "steps_per_epoch": _steps_per_epoch(n_train, batch),
-                   "world_size": world, "device": str(device), "checkpoint": str(ckpt / "last.pt"),
-                   "epochs_trained_now": epochs - resumed, "seconds_this_call": seconds,
+        "config": {"model": p.config["model"], "n_params": n_params, "code": code_version(), "key": p.key,
+                   "protocol": row.family, "fit": {k: v for k, v in kw.items() if k not in ("augment", "input_fn")},
+                   "augment": type(kw["augment"]).__name__,
+                   "input": getattr(kw.get("input_fn"), "__name__", "image"), "loss": row.loss.__name__,
+                   "samples": row.sampler.describe(), "n_train": n_train,
+                   "steps_per_epoch": steps_per_epoch(n_train, batch),
+                   "world_size": world, "device": str(device), "checkpoint": str(job.ckpt / "last.pt"),
+                   "epochs_trained_now": p.epochs - resumed, "seconds_this_call": seconds,
                    "measured": {"steps": probe.steps, "batch_per_process": probe.largest or None}},
     }
-    _record(json_path, record)
-    say(f"{run}: median {metrics['median_t_m']:.3f} m, {metrics['median_r_deg']:.2f} deg on {metrics['n']} test "
+    _record(job.json_path, record)
+    say(f"{p.name}: median {metrics['median_t_m']:.3f} m, {metrics['median_r_deg']:.2f} deg on {metrics['n']} test "
         f"frames; trained {record['train_s']:.1f} s" + (" (nothing trained now: the run was finished)"
-                                                         if resumed >= epochs else "") + f" -> {json_path}")
+                                                         if resumed >= p.epochs else "") + f" -> {job.json_path}")
     return 0

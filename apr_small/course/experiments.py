@@ -5,23 +5,23 @@ budget and seeds" (DESIGN.md). This module is that recipe, in one place:
 
 * :func:`scene_data` gives the train and test splits of a scene at the budget's image
   size and length;
-* :func:`train_and_evaluate` builds a model from a seed, trains it with
+* :func:`plan_run` builds a model from a seed and describes the run without training it
+  (its configuration and run key); :func:`train_plan` trains it with
   :func:`apr_small.train.fit`, evaluates it on the test split and records the run as
-  JSON (``$APR_RESULTS_DIR/<run_name>.json``).
+  JSON (``$APR_RESULTS_DIR/<run_name>.json``); :func:`train_and_evaluate` does both;
+* :func:`protocol_run` trains a model family's headline run from its row of
+  :mod:`apr_small.course.protocols` (the protocol itself lives there), as its chapter and
+  ``python -m apr_small.train`` do.
 
 A run is checkpointed under ``home_dir()/runs/<run_name>-<key>``, where the key hashes
-the whole configuration *and the source code of apr_small*: a chapter that asks for a
-run another chapter already trained in the same build (the PoseNet baseline, say) gets
-the same weights without training again, and a change to the package can never serve a
-stale model.
+the whole configuration *and the source code that can change a result*
+(:func:`apr_small.runspec.code_version`): a chapter that asks for a run another chapter
+already trained in the same build (the PoseNet baseline, say) gets the same weights
+without training again, and a change to that code can never serve a stale model.
 """
 
 from __future__ import annotations
 
-import functools
-import hashlib
-import json
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,22 +32,15 @@ import torch.nn as nn
 from ..config import by_budget, home_dir, seed_everything
 from ..config import chapter as config_chapter
 from ..io import file_lock
+from ..runspec import code_version, spec_digest
 from ..runspec import describe as _describe  # one description of a run, shared with train.fit
+from . import protocols
+from .protocols import Protocol
 
-__all__ = ["code_version", "scene_data", "novel_data", "condition_data", "default_image_size", "train_and_evaluate", "RunResult",
-           "STANDARD_FIT", "standard_steps", "standard_fit", "standard_run", "seed_runs", "seed_name", "baseline",
-           "baseline_seeds", "HEADLINE_SEEDS", "steps_to_epochs", "evaluate_novel"]
-
-
-@functools.lru_cache(maxsize=1)
-def code_version() -> str:
-    """Hash of every ``.py`` file of the installed ``apr_small`` (changes whenever the code does)."""
-    root = Path(__file__).resolve().parent
-    h = hashlib.sha256()
-    for path in sorted(root.rglob("*.py")):
-        h.update(str(path.relative_to(root)).encode())
-        h.update(path.read_bytes())
-    return h.hexdigest()[:12]
+__all__ = ["scene_data", "novel_data", "condition_data", "default_image_size", "RunPlan", "run_key", "plan_run",
+           "train_plan", "train_and_evaluate", "RunResult", "protocol_plan", "protocol_run", "protocol_runs",
+           "standard_run", "seed_runs", "seed_name", "baseline", "baseline_seeds", "HEADLINE_SEEDS",
+           "evaluate_novel"]
 
 
 def default_image_size() -> int:
@@ -139,7 +132,57 @@ class RunResult:
         return out
 
 
-def train_and_evaluate(
+@dataclass
+class RunPlan:
+    """A run before it trains: the seeded model, its data and settings, and the run key.
+
+    ``model`` is built after seeding with ``seed`` (the weights depend on the seed only);
+    ``epochs`` and ``fit_kwargs`` are what :func:`apr_small.train.fit` is called with (with
+    ``max_steps`` when the run is ``steps`` long); ``config`` describes everything that
+    determines the result (:func:`apr_small.runspec.describe` of the data, the loss, the fit
+    settings and ``evaluate_fn``, plus the model's type and size, the seed, the length and
+    :func:`apr_small.runspec.code_version`) and ``key`` is :func:`run_key` of it.
+    """
+
+    name: str
+    model: nn.Module
+    train_set: Any
+    test_set: Any
+    loss: Callable
+    seed: int
+    epochs: int
+    steps: int
+    fit_kwargs: dict
+    evaluate_fn: Callable | None
+    config: dict
+    key: str
+
+    def metrics(self, input_fn: Callable | None = None) -> dict:
+        """The test metrics of ``model`` as it is now: ``evaluate_fn(model, test_set)``, else
+        :func:`apr_small.evaluate.evaluate`. ``input_fn`` (default: the run's own, from
+        ``fit_kwargs``) maps a batch to the model's input (the command line moves it to its device)."""
+        from ..evaluate import evaluate
+
+        input_fn = input_fn or self.fit_kwargs.get("input_fn")
+        if self.evaluate_fn is None:
+            return evaluate(self.model, self.test_set, input_fn=input_fn)
+        if input_fn is None:
+            return self.evaluate_fn(self.model, self.test_set)
+        return self.evaluate_fn(self.model, self.test_set, input_fn=input_fn)
+
+
+def run_key(config: dict) -> str:
+    """12 hex digits of sha256 over ``config`` (canonical JSON) without its ``run`` name.
+
+    The key says what was trained, not what it is called: the chapter's headline run and the
+    command line's default run of a family (named ``<family>_<scene>_seed<k>``) share a key
+    exactly when they train the same model on the same data the same way. A checkpoint folder
+    is ``<run>-<key>``, so two names never share weights.
+    """
+    return spec_digest({k: v for k, v in config.items() if k != "run"}, length=12)
+
+
+def plan_run(
     run_name: str,
     build: Callable[[], nn.Module],
     train_set,
@@ -147,36 +190,31 @@ def train_and_evaluate(
     loss: Callable | None = None,
     seed: int = 0,
     epochs: int | None = None,
-    record: bool = True,
-    progress: bool = False,
     steps: int | None = None,
     evaluate_fn: Callable | None = None,
+    hardware: dict | None = None,
     **fit_kwargs,
-) -> RunResult:
-    """Build a model with ``build()`` after seeding, train, evaluate on ``test_set``, record.
+) -> RunPlan:
+    """The :class:`RunPlan` of a run: seed, ``build()`` the model, fix the length, describe it; no training.
 
     Length: exactly ``steps`` optimisation steps (``fit(max_steps=...)``: the last epoch is
     cut short and the cosine schedule decays per step), or ``epochs``; by default the budget's
-    :func:`standard_steps`. Never wall-clock time, so every machine gives the same
-    numbers. ``**fit_kwargs`` go to :func:`apr_small.train.fit` (``lr``, ``batch_size``,
-    ``schedule``, ``augment``, ``input_fn``...). The model is the one after the last step
-    (a fixed schedule, no model selection on the test split). ``train_seconds`` is the
-    training time of the run that produced the weights; ``from_cache`` says whether this
-    call loaded them from the checkpoint of an identical finished run instead of training.
-    ``evaluate_fn(model, test_set) -> metrics`` replaces :func:`apr_small.evaluate.evaluate` (e.g.
-    :func:`apr_small.data.samplers.evaluate_centres` for a sequence model); it is part of the run key.
+    :func:`~apr_small.course.protocols.standard_steps`. ``loss`` defaults to
+    :class:`apr_small.losses.HomoscedasticLoss`. ``hardware`` (e.g. ``{"device": "cuda:0",
+    "world_size": 4}``) enters the config when given: a run on other hardware is another run
+    (the chapters train on one CPU process and never pass it).
     """
-    from ..evaluate import evaluate
     from ..losses import HomoscedasticLoss
-    from ..train import default_batch_size, fit
+    from ..train.schedule import steps_per_epoch, steps_to_epochs
 
-    batch = fit_kwargs.get("batch_size") or default_batch_size()  # the batch fit will use
+    batch = fit_kwargs.get("batch_size") or protocols.STANDARD_FIT["batch_size"]
+    fit_kwargs = dict(fit_kwargs, batch_size=batch)  # fit is told the batch the length is counted in
     if epochs is None:  # exactly `steps` steps: fit cuts the last epoch short
-        n_steps = standard_steps() if steps is None else steps
+        n_steps = protocols.standard_steps() if steps is None else steps
         epochs = steps_to_epochs(n_steps, len(train_set), batch)
         fit_kwargs = dict(fit_kwargs, max_steps=n_steps)
     else:
-        n_steps = epochs * _steps_per_epoch(len(train_set), batch)
+        n_steps = epochs * steps_per_epoch(len(train_set), batch)
     seed_everything(seed)
     model = build()
     loss_fn = loss if loss is not None else HomoscedasticLoss()
@@ -188,24 +226,55 @@ def train_and_evaluate(
     }
     if evaluate_fn is not None:
         config["evaluate"] = _describe(evaluate_fn)
-    key = hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()[:12]
-    ckpt = home_dir() / "runs" / f"{run_name}-{key}"
+    if hardware:
+        config["hardware"] = _describe(hardware)
+    return RunPlan(run_name, model, train_set, test_set, loss_fn, seed, epochs, n_steps, fit_kwargs, evaluate_fn,
+                   config, run_key(config))
+
+
+def train_plan(plan: RunPlan, record: bool = True, progress: bool = False) -> RunResult:
+    """Train ``plan`` with :func:`apr_small.train.fit` (or load its finished checkpoint), evaluate, record.
+
+    The checkpoint is ``home_dir()/runs/<name>-<key>``: an identical run asked for again (by
+    another chapter of the same build) is loaded, not trained. The model is the one after the
+    last step (a fixed schedule, no model selection on the test split). ``train_seconds`` is
+    the training time of the run that produced the weights; ``from_cache`` says whether this
+    call loaded them from the checkpoint of an identical finished run instead of training.
+    """
+    from ..train import fit
+
+    ckpt = home_dir() / "runs" / f"{plan.name}-{plan.key}"
     # Chapters executed in parallel share runs (chapter 6's PoseNet baselines): the second asker
     # waits here, then resumes the first one's finished checkpoint instead of training it again.
-    with file_lock(home_dir() / "runs" / f".{run_name}.lock"):
+    with file_lock(home_dir() / "runs" / f".{plan.name}.lock"):
         start = time.perf_counter()
-        history = fit(model, train_set, loss=loss_fn, epochs=epochs, seed=seed, checkpoint_dir=ckpt,
-                      progress=progress, **fit_kwargs)
+        history = fit(plan.model, plan.train_set, loss=plan.loss, epochs=plan.epochs, seed=plan.seed,
+                      checkpoint_dir=ckpt, progress=progress, **plan.fit_kwargs)
         seconds = time.perf_counter() - start
-        input_fn = fit_kwargs.get("input_fn")
-        metrics = (evaluate(model, test_set, input_fn=input_fn) if evaluate_fn is None
-                   else evaluate_fn(model, test_set))
+        metrics = plan.metrics()
         trained = history.time_s[-1] if history.time_s else seconds
-        from_cache = getattr(history, "resumed_at", 0) >= epochs  # a finished checkpoint: nothing trained now
+        from_cache = history.resumed_at >= plan.epochs  # a finished checkpoint: nothing trained now
         if record:
-            _record(run_name, key, metrics, {k: v for k, v in config.items() if k not in ("train", "test")},
+            _record(plan.name, plan.key, metrics, {k: v for k, v in plan.config.items() if k not in ("train", "test")},
                     history, from_cache, trained)
-    return RunResult(run_name, model, history, metrics, trained, from_cache, ckpt)
+    return RunResult(plan.name, plan.model, history, metrics, trained, from_cache, ckpt)
+
+
+def train_and_evaluate(run_name: str, build: Callable[[], nn.Module], train_set, test_set,
+                       loss: Callable | None = None, seed: int = 0, epochs: int | None = None, record: bool = True,
+                       progress: bool = False, steps: int | None = None, evaluate_fn: Callable | None = None,
+                       **fit_kwargs) -> RunResult:
+    """Build a model with ``build()`` after seeding, train, evaluate on ``test_set``, record:
+    :func:`train_plan` of :func:`plan_run` (see both).
+
+    ``**fit_kwargs`` go to :func:`apr_small.train.fit` (``lr``, ``batch_size``, ``schedule``,
+    ``augment``, ``input_fn``...). Never wall-clock time, so every machine gives the same
+    numbers. ``evaluate_fn(model, test_set) -> metrics`` replaces :func:`apr_small.evaluate.evaluate` (e.g.
+    :func:`apr_small.data.samplers.evaluate_centres` for a sequence model); it is part of the run key.
+    """
+    plan = plan_run(run_name, build, train_set, test_set, loss=loss, seed=seed, epochs=epochs, steps=steps,
+                    evaluate_fn=evaluate_fn, **fit_kwargs)
+    return train_plan(plan, record=record, progress=progress)
 
 
 def _record(run_name: str, key: str, metrics: dict, config: dict, history, from_cache: bool, trained: float) -> None:
@@ -254,47 +323,8 @@ def evaluate_novel(result: RunResult, scene: str, evaluate_fn: Callable | None =
     return metrics
 
 
-def _steps_per_epoch(n: int, batch_size: int) -> int:
-    return max(1, n // batch_size) if n > batch_size else 1  # fit drops the last incomplete batch
-
-
-def steps_to_epochs(steps: int, n_train: int, batch_size: int) -> int:
-    """The number of whole epochs that holds at least ``steps`` optimisation steps."""
-    if steps < 1:
-        raise ValueError(f"steps must be >= 1, got {steps}")
-    return max(1, math.ceil(steps / _steps_per_epoch(n_train, batch_size)))
-
-
-def standard_steps() -> int:
-    """Optimisation steps of a standard run: smoke 6, book 1,000, full 6,000 (at :data:`STANDARD_FIT`'s batch).
-
-    Exact since ``fit(max_steps=...)`` (the last epoch is cut short); before, they were
-    rounded up to whole epochs (1,050 at batch 32)."""
-    return by_budget(smoke=6, book=1000, full=6000)
-
-
-# The protocol every architecture chapter shares: change it here, and every chapter's
-# model and baseline change together. Adam, batch 32, cosine decay to 1 % over a fixed
-# number of steps, colour jitter (ColourJitter's defaults), the last model evaluated.
-# Our choices, measured on PoseNet tiny, office, seed 0, 1,000 steps (median translation):
-# lr 1e-3 / batch 32: 0.242 m; 2e-3 / 32: 0.200 m; 3e-3 / 32: 0.193 m; 2e-3 / 16: 0.227 m
-# (stairs 0.170 m at batch 32, 0.196 m at 16). Batch 16 was tried for a whole cold build and
-# dropped: 1,000 steps round up to 4 epochs (1,200 steps) of 300, and a step of these tiny
-# models costs ~0.8-0.9 of a batch-32 step (per-step overhead dominates), so a run took as
-# long as at batch 32 (CA-Net 75 s, PoseNet 25-44 s) and was less accurate (office, 3 seeds,
-# 0.268 m against 0.247 m at batch 32 and lr 1e-3).
-#: the training protocol of every chapter's standard runs (see the comments above)
-STANDARD_FIT = {"lr": 2e-3, "batch_size": 32, "schedule": "cosine", "weight_decay": 0.0}
-
 #: the seeds of a headline comparison: run ``<name>``, ``<name>_seed1``, ``<name>_seed2``
 HEADLINE_SEEDS = (0, 1, 2)
-
-
-def standard_fit() -> dict:
-    """:data:`STANDARD_FIT` plus the standard colour-jitter augmentation (a fresh dict)."""
-    from ..data import ColourJitter
-
-    return dict(STANDARD_FIT, augment=ColourJitter())
 
 
 def seed_name(run_name: str, seed: int) -> str:
@@ -305,14 +335,15 @@ def seed_name(run_name: str, seed: int) -> str:
 def standard_run(run_name: str, build: Callable[[], nn.Module], scene: str, loss: Callable | None = None,
                  seed: int = 0, epochs: int | None = None, image_size: int | None = None,
                  steps: int | None = None, train_kw: dict | None = None, **overrides) -> RunResult:
-    """Train ``build()`` on ``scene`` with :func:`standard_fit` (plus ``overrides``) and evaluate.
+    """Train ``build()`` on ``scene`` with :func:`~apr_small.course.protocols.standard_fit` (plus
+    ``overrides``) and evaluate.
 
-    ``steps`` defaults to :func:`standard_steps`; ``train_kw`` changes the training split
+    ``steps`` defaults to :func:`~apr_small.course.protocols.standard_steps`; ``train_kw`` changes the training split
     (:func:`scene_data`). The run is recorded as ``<run_name>`` and cached like
     :func:`train_and_evaluate`.
     """
     train, test = scene_data(scene, image_size=image_size, **(train_kw or {}))
-    kw = dict(standard_fit(), **overrides)
+    kw = dict(protocols.standard_fit(), **overrides)
     return train_and_evaluate(run_name, build, train, test, loss=loss, seed=seed, epochs=epochs, steps=steps, **kw)
 
 
@@ -322,16 +353,43 @@ def seed_runs(run_name: str, build: Callable[[], nn.Module], scene: str, seeds=H
     return [standard_run(seed_name(run_name, s), build, scene, seed=s, **kw) for s in seeds]
 
 
+def protocol_plan(family: str | Protocol, scene: str, seed: int = 0, image_size: int | None = None) -> RunPlan:
+    """The :class:`RunPlan` of a family's headline run on ``scene``, as its chapter trains it; no training.
+
+    ``family``: a name of :data:`~apr_small.course.protocols.PROTOCOLS` or a
+    :class:`~apr_small.course.protocols.Protocol` row (e.g. one changed with
+    ``dataclasses.replace``). The run is named ``<row.run>_<scene>[_seed<k>]`` (:func:`seed_name`),
+    trained on the row's samples of :func:`scene_data`'s training split with the row's loss,
+    learning rate, batch, input and length, and scored with its ``evaluate_fn``.
+    """
+    row = family if isinstance(family, Protocol) else protocols.protocol(family)
+    frames, test = scene_data(scene, image_size=image_size)
+    return plan_run(seed_name(row.stem(scene), seed), row.build, row.sampler.train(frames, seed),
+                    row.sampler.test(test), loss=row.loss(frames), seed=seed, steps=row.n_steps(),
+                    evaluate_fn=row.evaluate_fn, **row.fit_kwargs())
+
+
+def protocol_run(family: str | Protocol, scene: str, seed: int = 0, image_size: int | None = None) -> RunResult:
+    """Train (or load from the run cache) a family's headline run on ``scene``: :func:`train_plan`
+    of :func:`protocol_plan`. ``python -m apr_small.train --model <family> --scene <scene>``
+    trains the same run (same run key)."""
+    return train_plan(protocol_plan(family, scene, seed, image_size))
+
+
+def protocol_runs(family: str | Protocol, scene: str, seeds=HEADLINE_SEEDS,
+                  image_size: int | None = None) -> list[RunResult]:
+    """:func:`protocol_run` once per seed (runs ``<stem>``, ``<stem>_seed1``, ...), in seed order."""
+    return [protocol_run(family, scene, seed=s, image_size=image_size) for s in seeds]
+
+
 def baseline(scene: str, seed: int = 0, image_size: int | None = None) -> RunResult:
-    """The PoseNet baseline of chapter 6 on ``scene`` (recorded as ``posenet_<scene>[_seed<k>]``).
+    """The PoseNet baseline of chapter 6 on ``scene`` (recorded as ``posenet_<scene>[_seed<k>]``):
+    :func:`protocol_run` of the ``posenet`` row.
 
     Every chapter that compares with PoseNet calls this, so the baseline is trained once
     per build (the run cache) and is the same model everywhere.
     """
-    from ..models import build_model
-
-    return standard_run(seed_name(f"posenet_{scene}", seed), lambda: build_model("posenet", "tiny"), scene,
-                        seed=seed, image_size=image_size)
+    return protocol_run("posenet", scene, seed=seed, image_size=image_size)
 
 
 def baseline_seeds(scene: str, seeds=HEADLINE_SEEDS, image_size: int | None = None) -> list[RunResult]:

@@ -30,7 +30,7 @@ from ..config import by_budget
 from ..data.samplers import CentredWindows, ViewGroupDataset, evaluate_centres
 from ..losses import HomoscedasticLoss
 from ..models.canet import canet_loss
-from ..models.cohatnet import rgbd_input
+from ..models.cohatnet import DEPTH_SCALE_M, rgbd_input
 from ..models.mvgnn import MVGNNLoss
 from ..models.transapr import transapr_loss
 from ..models.vgg_ca_spm import beta_from_spread, vgg_ca_spm_loss
@@ -166,34 +166,45 @@ Sampler = Union[Frames, Windows, ViewGroups]
 
 # ----------------------------------------------------------------------------- losses
 # Factories of the training frames (single images, the split before any sampler), so that a
-# loss can depend on the scene (VGG-CA-SPM's beta).
+# loss can depend on the scene (VGG-CA-SPM's beta), and of the model's variant (``None``: the
+# family's default), so that an ablation row that changes the loss (MV-GNN without the graph
+# term) trains with its own.
 
 
-def learned_l1(frames) -> HomoscedasticLoss:
-    """The book's default loss: learned-weight L1 (Kendall and Cipolla 2017, chapter 5), ``s_t = 0``, ``s_q = -3``."""
+def learned_l1(frames, variant: str | None = None) -> HomoscedasticLoss:
+    """The book's default loss: learned-weight L1 (Kendall and Cipolla 2017, chapter 5),
+    :class:`~apr_small.losses.HomoscedasticLoss` with ``s_t = 0``, ``s_q = -3``."""
     return HomoscedasticLoss()
 
 
-def canet_eq14(frames) -> HomoscedasticLoss:
-    """Eq. (14) of CA-Net at the paper's initial ``beta, gamma = 0, -3`` (:func:`~apr_small.models.canet.canet_loss`)."""
+def canet_eq14(frames, variant: str | None = None) -> HomoscedasticLoss:
+    """Eq. (14) of CA-Net at the paper's initial ``beta, gamma = 0, -3``
+    (:func:`~apr_small.models.canet.canet_loss`)."""
     return canet_loss()
 
 
-def vgg_eq3(frames):
+def vgg_eq3(frames, variant: str | None = None):
     """Eq. (3) of VGG-CA-SPM with ``beta`` from the spread of the training poses
     (:func:`~apr_small.models.vgg_ca_spm.beta_from_spread`, PoseNet's rule; chapter 9)."""
     return vgg_ca_spm_loss(beta_from_spread(frames.t, frames.q))
 
 
-def transapr_eq67(frames):
+def transapr_eq67(frames, variant: str | None = None):
     """Eqs. (6)-(7) of TransAPR: absolute and relative poses of the window, one learned pair
     (:func:`~apr_small.models.transapr.transapr_loss`, ``beta, gamma = 0, -3``)."""
     return transapr_loss()
 
 
-def mvgnn_graph(frames) -> MVGNNLoss:
-    """MV-GNN's graph loss: every view's pose and every edge's relative pose, learned weights."""
-    return MVGNNLoss(graph=True)
+def mvgnn_graph(frames, variant: str | None = None) -> MVGNNLoss:
+    """MV-GNN's graph loss (:class:`~apr_small.models.mvgnn.MVGNNLoss`, ``graph=True``): every view's
+    pose and the relative pose of every edge kept after the last pooling, one learned pair. A
+    variant row of the ablation sets the graph term itself (``graph_loss``: ``mp1_nograph`` has none)."""
+    if variant is None:
+        return MVGNNLoss(graph=True)
+    from ..models import model_variants
+
+    rows = model_variants("mvgnn")  # an unknown variant is reported by build_model, with the known ones
+    return MVGNNLoss(graph=rows[variant].graph_loss if variant in rows else True)
 
 
 # ----------------------------------------------------------------------------- rows
@@ -205,7 +216,7 @@ class Protocol:
 
     ``family``: the registered model (``build_model(family, ...)``); ``label`` and ``chapter``
     name it in tables; ``run``: the stem of its run names, ``<run>_<scene>[_seed<k>]``.
-    ``sampler``, ``loss`` (``loss(training_frames) -> loss``), ``lr``, ``batch_size`` (samples
+    ``sampler``, ``loss`` (``loss(training_frames, variant=None) -> loss``), ``lr``, ``batch_size`` (samples
     per step: images, windows or view groups) and ``steps`` (``None``: :func:`standard_steps`)
     are the training; ``in_channels`` and ``input_fn`` the model's input (``None``: the
     image); ``evaluate_fn(model, test, input_fn=...)`` the metrics (``None``:
@@ -284,11 +295,12 @@ PROTOCOLS: dict[str, Protocol] = {row.family: row for row in (
              paper="Adam, lr 1e-4, batch 16, 150 epochs per fold (CoHatNet, Sec. 3.4)"),
     Protocol("cohatnet", "CoHatNet (RGB-D)", "10", "cohatnet_rgbd", learned_l1, in_channels=4, input_fn=rgbd_input,
              paper="Adam, lr 1e-4, batch 16, 150 epochs per fold, RGB-D (Sec. 3.4)",
-             why="RGB-D input: depth / 4 m as a fourth channel"),
+             why=f"RGB-D input: depth / {DEPTH_SCALE_M:g} m as a fourth channel"),
     Protocol("transapr", "TransAPR", "11", "transapr", transapr_eq67, sampler=_WINDOWS, lr=1e-3,
              batch_size=max(1, round(_IMAGES / _WINDOWS.T)),
              evaluate_fn=functools.partial(evaluate_centres, T=_WINDOWS.T, skip=_WINDOWS.skip),
-             paper="Adam, weight decay 5e-4, lr 1e-4 (backbone 1e-5) /10 at epoch 200, batch 32, 300 epochs (Sec. IV-A)",
+             paper="Adam, weight decay 5e-4, lr 1e-4 (backbone 1e-5) /10 at epoch 200, batch 32, 300 epochs "
+                   "(Sec. IV-A)",
              # measured on office, one thread, 1,000 steps, seeds 0/1: median translation
              # 0.344/0.299 m at 1e-3, 0.392/0.300 m at 5e-4, against 0.606/0.584/0.575 m (3 seeds)
              # at the protocol's 2e-3 (chapter 11 retrains one seed at 2e-3)

@@ -3,14 +3,14 @@
 An inline code literal of a chapter (``nodes.literal``: Markdown backticks, never a code
 cell, a cell's output or maths) whose text names one documented ``apr_small`` object becomes
 a link to that object's anchor, e.g. ``apr_small.data.samplers.evaluate_centres``,
-``experiments.standard_fit()``, ``fit`` or ``data.samplers.ViewGroupDataset``. The rules
+``protocols.standard_fit()``, ``fit`` or ``data.samplers.ViewGroupDataset``. The rules
 (:func:`mention_target`, our choice):
 
 * a trailing call ``(...)`` is stripped; what is left must be a dotted Python name;
 * a name that the page's code cells import from ``apr_small`` means what they import
   (``G.quat_mul`` after ``from apr_small import geometry as G``);
 * it names an object when it equals a documented fully qualified name or is a suffix of one
-  that starts after a dot (``standard_fit`` matches ``apr_small.course.experiments.standard_fit``);
+  that starts after a dot (``standard_fit`` matches ``apr_small.course.protocols.standard_fit``);
   a name a package re-exports (``apr_small.data.SyntheticScene``) is an alias of the object;
 * all matches must be the same object, otherwise (``render``: a module and a method) the
   mention stays plain text, as does a name that matches nothing;
