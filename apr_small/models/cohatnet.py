@@ -9,8 +9,9 @@ and Fig. 4): with ``X = reshape(F)`` the tokens of the input map ``F`` (``HW x C
 * ``F_hat = LN(F + Attention(Q, K, V))`` (Eq. 4, post-norm).
 
 Depth enters as a fourth input channel (early fusion, ``in_channels=4``). The sizes and rows are
-CoAtNet's (:mod:`apr_small.models.coatnet`): :data:`PAPER` and :data:`TINY`, and Table 1 of the
-paper, L/D per stage for CoHatNet-0 ... -4, is :data:`VARIANTS`: ``build_model("cohatnet",
+CoAtNet's (:mod:`apr_small.models.coatnet`): :data:`~apr_small.models.coatnet.PAPER` and
+:data:`~apr_small.models.coatnet.TINY`, and Table 1 of the paper, L/D per stage for CoHatNet-0
+... -4, is :data:`~apr_small.models.coatnet.VARIANTS`: ``build_model("cohatnet",
 "paper")`` is CoHatNet-0, ``variant="4"`` CoHatNet-4.
 
 Two versions of the hybrid block, ``hybrid=`` (the rows of :data:`HYBRID`, :class:`HybridPreset`;
@@ -197,7 +198,7 @@ def build_cohatnet(size: str = "tiny", in_channels: int = 3, variant: str = "0",
                    stride_at: str = "1x1", **overrides) -> CoAtNet:
     """CoHatNet builder, registered as ``"cohatnet"``.
 
-    ``variant``: CoHatNet-k, row ``"0"`` ... ``"4"`` of :data:`VARIANTS` (Table 1; default ``"0"``) at
+    ``variant``: CoHatNet-k, row ``"0"`` ... ``"4"`` of :data:`~apr_small.models.coatnet.VARIANTS` (Table 1; default ``"0"``) at
     ``size`` ``"paper"`` (256 px, Sec. 3.4) or ``"tiny"`` (the CPU size of
     :data:`~apr_small.models.coatnet.TINY`, scaled for rows 1-4). ``hybrid``: ``"paper"`` or
     ``"code"`` (:data:`HYBRID`); ``head`` defaults to the preset's (``"fc"`` / ``"code"``);
