@@ -104,3 +104,15 @@ def test_parallel_execution_summary_reaches_the_build_report(tmp_path):
     assert "2 chapters 2 at a time" in text and "15 s of chapter execution in 12 s" in text
     assert "chapters/50_b.md afterwards, alone" in text and "budget smoke" in text
     assert "No record" in execution_sentence(None)
+
+
+def test_a_chapter_keeps_its_threads_when_it_is_retried():
+    """run_parallel asks chapter_threads for first tries and retries alike: two chapters at a time
+    train at one thread each, the chapters run last alone at the default."""
+    chapters = [Path("chapters/08_canet.md"), Path("chapters/50_benchmarks.md")]
+    assert run_chapter.chapter_threads(chapters, 2, {chapters[1]}) == {chapters[0]: 1, chapters[1]: None}
+    assert run_chapter.chapter_threads(chapters, 1) == {chapters[0]: None, chapters[1]: None}
+    import inspect
+
+    source = inspect.getsource(run_chapter.run_parallel)
+    assert source.count("threads_of[") == 2 and "None, cache is not None" not in source

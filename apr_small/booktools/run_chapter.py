@@ -111,6 +111,14 @@ def _execute_job(path: str, out_dir: str, budget_name: str, threads: int | None,
         return path, 0.0, None, traceback.format_exc()
 
 
+def chapter_threads(chapters: list[Path], jobs: int, last: set[Path] | None = None) -> dict[Path, int | None]:
+    """The torch threads of each chapter's kernel (``OMP_NUM_THREADS``; ``None``: torch's default):
+    one each while ``jobs > 1`` chapters run at once, the default for those in ``last`` (alone) and
+    for ``jobs == 1``. A chapter that is retried keeps its number, so its runs are the same numbers."""
+    last = set(last or ())
+    return {Path(c): (None if Path(c) in last or jobs == 1 else 1) for c in chapters}
+
+
 def run_parallel(chapters: list[Path], out_dir: Path, budget_name: str, jobs: int,
                  cache_dir: Path | None = None, last: set[Path] | None = None) -> dict[Path, float]:
     """Execute ``chapters`` ``jobs`` at a time (one thread each); those in ``last`` afterwards, alone.
@@ -154,12 +162,17 @@ def run_parallel(chapters: list[Path], out_dir: Path, budget_name: str, jobs: in
     # waited until the cell timeout. A chapter that fails is executed once more, alone.
     spawn = multiprocessing.get_context("spawn")
     retry: list[Path] = []
-    for group, workers, threads in ((first, jobs, 1 if jobs > 1 else None), (final, 1, None)):
+    # A retried chapter keeps its torch threads: CPU kernels reduce in another order with another
+    # number of threads, so a chapter retried alone at two threads trained other numbers than the
+    # same chapter at one thread (seen in a cold build: the runs a retry trained differed, the
+    # ones it loaded from the run cache did not).
+    threads_of = chapter_threads(chapters, jobs, last)
+    for group, workers in ((first, jobs), (final, 1)):
         if not group:
             continue
         with ProcessPoolExecutor(max_workers=min(workers, len(group)), mp_context=spawn,
                                  max_tasks_per_child=1) as pool:
-            futures = [pool.submit(_execute_job, str(c), str(out_dir), budget_name, threads, cache is not None)
+            futures = [pool.submit(_execute_job, str(c), str(out_dir), budget_name, threads_of[c], cache is not None)
                        for c in group]
             for future in as_completed(futures):
                 path, secs, nb_json, error = future.result()
@@ -170,7 +183,8 @@ def run_parallel(chapters: list[Path], out_dir: Path, budget_name: str, jobs: in
                 collect(path, secs, nb_json, error)
     for path in retry:
         with ProcessPoolExecutor(max_workers=1, mp_context=spawn, max_tasks_per_child=1) as pool:
-            collect(*pool.submit(_execute_job, str(path), str(out_dir), budget_name, None, cache is not None).result())
+            collect(*pool.submit(_execute_job, str(path), str(out_dir), budget_name, threads_of[path],
+                                 cache is not None).result())
     if failed:
         raise RuntimeError(f"{len(failed)} chapter(s) failed:\n\n" + "\n\n".join(failed))
     return seconds
