@@ -13,8 +13,9 @@ execute:
   # renders the cached outputs; a chapter missing from the cache is executed here.
   execute_notebooks: cache
   cache: _build/.jupyter_cache
-  # A cell that runs longer than this is an error (raise_on_error), never a silent skip.
-  timeout: 900
+  # A cell that runs longer than this is an error (raise_on_error), never a silent skip; the same
+  # limit as run_chapter.CELL_TIMEOUT_S (a slow day took chapter 8's headline cell past 900 s).
+  timeout: 1800
   allow_errors: false
   stderr_output: show
 

@@ -64,7 +64,12 @@ def _book_root(path: Path) -> Path:
     return Path(path).resolve().parent
 
 
-def execute(path: Path, out_dir: Path, timeout: int = 900, nb=None, env: dict | None = None) -> float:
+#: seconds one cell may run before the chapter fails (a hang, not a slow day): on 2026-12-18 chapter 8's
+#: headline cell (three CA-Net seeds and their baselines, one thread) ran past 900 s in a cold build
+CELL_TIMEOUT_S = 1800
+
+
+def execute(path: Path, out_dir: Path, timeout: int = CELL_TIMEOUT_S, nb=None, env: dict | None = None) -> float:
     """Execute one MyST notebook; return the wall time in seconds (raises on any cell error).
 
     ``nb``: the notebook already read (:func:`read_chapter`); executed in place. ``env``: the
