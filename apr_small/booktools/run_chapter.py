@@ -138,6 +138,11 @@ def run_parallel(chapters: list[Path], out_dir: Path, budget_name: str, jobs: in
     if jobs > 1:  # the later chapters train the most: start them first, fill in with the short ones
         first = first[::-1]
     final = [c for c in chapters if c in last]
+    # A retried chapter keeps its torch threads: CPU kernels reduce in another order with another
+    # number of threads, so a chapter retried alone at two threads trained other numbers than the
+    # same chapter at one thread (seen in a cold build: the runs a retry trained differed, the
+    # ones it loaded from the run cache did not).
+    threads_of = chapter_threads(chapters, jobs, last)
     cache = None
     if cache_dir is not None:
         from jupyter_cache import get_cache
@@ -157,7 +162,7 @@ def run_parallel(chapters: list[Path], out_dir: Path, budget_name: str, jobs: in
             cache.cache_notebook_bundle(CacheBundleIn(nbformat.reads(nb_json, as_version=4), str(Path(path).resolve()),
                                                       data={"execution_seconds": secs}),
                                         check_validity=False, overwrite=True)
-        print(f"{path}: {secs:.1f} s (APR_BUDGET={budget_name}{', 1 thread' if jobs > 1 and Path(path) not in last else ''})",
+        print(f"{path}: {secs:.1f} s (APR_BUDGET={budget_name}{', 1 thread' if threads_of.get(Path(path)) == 1 else ''})",
               flush=True)
 
     import multiprocessing
@@ -167,11 +172,6 @@ def run_parallel(chapters: list[Path], out_dir: Path, budget_name: str, jobs: in
     # waited until the cell timeout. A chapter that fails is executed once more, alone.
     spawn = multiprocessing.get_context("spawn")
     retry: list[Path] = []
-    # A retried chapter keeps its torch threads: CPU kernels reduce in another order with another
-    # number of threads, so a chapter retried alone at two threads trained other numbers than the
-    # same chapter at one thread (seen in a cold build: the runs a retry trained differed, the
-    # ones it loaded from the run cache did not).
-    threads_of = chapter_threads(chapters, jobs, last)
     for group, workers in ((first, jobs), (final, 1)):
         if not group:
             continue
