@@ -20,14 +20,22 @@ Rules (our choices):
   described by its type and ``params``, plus its ``augment`` where it has one;
 * another dataset by its type, length, a digest of its poses ``t`` (or of its ``base``
   dataset, e.g. :class:`apr_small.data.SequenceDataset`), and its public attributes that
-  are plain values, small tensors, datasets or callables (``root``, ``split``, ``height``,
-  ``augment``...). Lists of records are skipped (the poses digest covers them);
+  are plain values, small lists or dicts of them, small tensors, datasets or callables
+  (``root``, ``split``, ``height``, ``augment``, a real dataset's ``files_sha256``, the
+  digest of the files it reads). Lists of records are skipped (the poses digest covers them);
 * an ``nn.Module`` (a loss) by its type, ``repr``, public plain attributes, tensors of its
   state (values or digest) and which parameters are trained (``requires_grad``);
 * a Python function by its qualified name, a digest of its compiled code, its default
-  arguments and the values it closes over (so two lambdas with other constants differ);
-  global variables it reads are *not* described; a ``functools.partial`` by its function
-  and arguments; a bound method by its object and name;
+  arguments and the values it closes over (so two lambdas with other constants differ),
+  and, for a function defined outside this package and outside installed libraries (a
+  notebook's, a test's, a script's), the global variables it reads (``SCALE = 2.0`` read by
+  an ``input_fn``); this package's functions are covered by :func:`code_version`, a
+  library's by its version; a ``functools.partial`` by its function and arguments; a bound
+  method by its object and name; a set by its sorted members;
+* a model (:func:`describe_model`) by its type, ``repr``, parameter shapes, which parameters
+  are trained, and the public plain attributes of *every* submodule, so a hyper-parameter
+  held as a plain attribute (``PoseHead.dropout``) is part of it; :func:`state_digest` is
+  the sha256 of a module's weights (a run's initial weights, a finished run's final ones);
 * any other object by its type and public plain attributes. An object with a
   ``set_epoch`` method (:class:`apr_small.data.Augment`) holds its ``epoch`` for the
   training engine, which sets it every epoch: that attribute is state, not a setting,
@@ -40,6 +48,7 @@ import functools
 import hashlib
 import json
 import re
+import sysconfig
 import types
 from pathlib import Path, PurePath
 from typing import Any
@@ -48,7 +57,8 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-__all__ = ["describe", "spec_digest", "spec_diff", "code_version", "RESULT_MODULES", "NON_RESULT_MODULES"]
+__all__ = ["describe", "describe_model", "state_digest", "spec_digest", "spec_diff", "code_version", "RESULT_MODULES",
+           "NON_RESULT_MODULES"]
 
 #: the source files (relative to the package, globs) that can change a trained model or a
 #: metric: the science, the training engine, and the course's protocols and experiments.
@@ -62,8 +72,8 @@ RESULT_MODULES = (
 #: printing, the book's machinery, the exercises' checkers): editing them keeps every cached
 #: run. Every ``.py`` file of the package is in exactly one of the two lists (tested).
 NON_RESULT_MODULES = (
-    "io.py", "plotting.py", "course/results.py", "course/report.py", "course/cli.py", "course/bench.py",
-    "course/bench_render.py", "exercises/*.py", "booktools/*.py", "booktools/*/*.py",
+    "io.py", "plotting.py", "widgets.py", "course/results.py", "course/report.py", "course/cli.py", "course/bench.py",
+    "course/bench_render.py", "course/speed.py", "exercises/*.py", "booktools/*.py", "booktools/*/*.py",
 )
 
 _SMALL = 16  # tensors with at most this many numbers are described by their values
@@ -124,6 +134,39 @@ def describe(obj: Any) -> Any:
     return _describe(obj, ())
 
 
+def describe_model(model: nn.Module) -> dict:
+    """The architecture and settings of ``model``, without its weights: its type, ``repr``, the
+    shape of every tensor of its state, the parameters that are not trained, and the public
+    plain attributes of every submodule (``{"": {...}, "head": {"dropout": 0.1}, ...}``; the
+    submodules with none are left out). The resume guard
+    (:func:`apr_small.train.checkpoint.run_spec`) and the run key
+    (:func:`apr_small.course.experiments.plan_run`) both describe a model with it."""
+    modules = {}
+    for name, module in model.named_modules():
+        attrs = _attrs(module, (id(module),), modules=False)
+        if attrs:
+            modules[name] = attrs
+    return {"type": _qualname(type(model)), "repr": repr(model),
+            "shapes": [[k, list(v.shape)] for k, v in model.state_dict().items()],
+            "frozen": [k for k, p in model.named_parameters() if not p.requires_grad], "modules": modules}
+
+
+def state_digest(module: nn.Module | dict) -> str:
+    """16 hex digits of sha256 over the names, dtypes, shapes and bytes of every tensor of the
+    state of ``module`` (an ``nn.Module`` or a state dict): the identity of its weights,
+    whatever the device or memory layout they are held in."""
+    state = module.state_dict() if isinstance(module, nn.Module) else module
+    h = hashlib.sha256()
+    for k, v in state.items():
+        if not torch.is_tensor(v):  # e.g. a module's extra state
+            h.update(f"{k}|{v!r}|".encode())
+            continue
+        t = v.detach().cpu().contiguous()
+        h.update(f"{k}|{t.dtype}|{list(t.shape)}|".encode())
+        h.update((t.float() if t.dtype == torch.bfloat16 else t).numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
 def _tensor(t: torch.Tensor) -> Any:
     t = t.detach().cpu()
     if t.numel() <= _SMALL:
@@ -153,8 +196,9 @@ def _qualname(obj: Any) -> str:
     return f"{getattr(obj, '__module__', '')}.{getattr(obj, '__qualname__', getattr(obj, '__name__', '?'))}"
 
 
-def _attrs(obj: Any, seen: tuple) -> dict:
-    """Public attributes of ``obj`` that are plain values, small lists, tensors, datasets or callables."""
+def _attrs(obj: Any, seen: tuple, modules: bool = True) -> dict:
+    """Public attributes of ``obj`` that are plain values, small lists, tensors, datasets or callables
+    (and modules, unless ``modules=False``: :func:`describe_model` describes each submodule itself)."""
     out = {}
     skip_epoch = callable(getattr(obj, "set_epoch", None))
     for k, v in sorted(vars(obj).items()):
@@ -164,7 +208,12 @@ def _attrs(obj: Any, seen: tuple) -> dict:
             out[k] = _describe(v, seen)
         elif isinstance(v, (list, tuple)) and len(v) <= _SMALL and all(_plain(x) for x in v):
             out[k] = _describe(v, seen)
-        elif isinstance(v, (torch.utils.data.Dataset, nn.Module, functools.partial)) or callable(v):
+        elif isinstance(v, dict) and len(v) <= _SMALL and all(_plain(x) for x in v.values()):
+            out[k] = _describe(v, seen)  # settings held in a dict (``self.cfg = {"dropout": 0.1}``)
+        elif isinstance(v, nn.Module):
+            if modules:
+                out[k] = _describe(v, seen)
+        elif isinstance(v, (torch.utils.data.Dataset, functools.partial)) or callable(v):
             out[k] = _describe(v, seen)
     return out
 
@@ -185,6 +234,8 @@ def _describe(obj: Any, seen: tuple) -> Any:
         return str(obj) if isinstance(obj, PurePath) else obj
     if isinstance(obj, (list, tuple)):
         return [_describe(o, seen) for o in obj]
+    if isinstance(obj, (set, frozenset)):  # its order depends on the hash seed
+        return {"set": sorted((_describe(o, seen) for o in obj), key=lambda d: json.dumps(d, default=str))}
     if isinstance(obj, dict):
         return {str(k): _describe(v, seen) for k, v in obj.items()}
     if torch.is_tensor(obj):
@@ -213,9 +264,12 @@ def _describe(obj: Any, seen: tuple) -> Any:
                 "kw": _describe(obj.keywords, seen)}
     if isinstance(obj, types.FunctionType):
         closure = [c.cell_contents for c in obj.__closure__ or () if _cell_filled(c)]
-        return {"function": _qualname(obj), "code": _code_digest(obj.__code__),
-                "defaults": _describe(obj.__defaults__, seen), "kwdefaults": _describe(obj.__kwdefaults__, seen),
-                "closure": _describe(closure, seen)}
+        d = {"function": _qualname(obj), "code": _code_digest(obj.__code__),
+             "defaults": _describe(obj.__defaults__, seen), "kwdefaults": _describe(obj.__kwdefaults__, seen),
+             "closure": _describe(closure, seen)}
+        if _user_code(obj):
+            d["globals"] = {k: _describe(v, seen) for k, v in sorted(_globals_read(obj).items())}
+        return d
     if isinstance(obj, types.MethodType):
         return {"method": obj.__func__.__name__, "of": _describe(obj.__self__, seen),
                 "function": _describe(obj.__func__, seen)}
@@ -224,6 +278,44 @@ def _describe(obj: Any, seen: tuple) -> Any:
     if hasattr(obj, "__dict__"):
         return {"type": _qualname(type(obj)), "attrs": _attrs(obj, seen)}
     return re.sub(r" at 0x[0-9a-fA-F]+", "", repr(obj))
+
+
+def _library_paths() -> tuple[str, ...]:
+    paths = {sysconfig.get_paths()[k] for k in ("stdlib", "platstdlib", "purelib", "platlib")}
+    return tuple(str(Path(p).resolve()).rstrip("/") + "/" for p in paths)
+
+
+_LIBRARIES = _library_paths()
+
+
+def _user_code(fn: types.FunctionType) -> bool:
+    """Whether ``fn`` is defined outside this package and outside the installed libraries and the
+    standard library (a notebook's, a test's or a script's function), so its globals are described."""
+    module = getattr(fn, "__module__", None) or ""
+    if module == __package__ or module.startswith(f"{__package__}."):
+        return False
+    path = fn.__code__.co_filename  # where it was written: a notebook cell's file, a test, a library
+    try:
+        resolved = str(Path(path).resolve())
+    except (OSError, ValueError):
+        return True
+    return not resolved.startswith(_LIBRARIES)
+
+
+def _names(code: types.CodeType) -> set[str]:
+    """The global names ``code`` and the code objects nested in it (lambdas, comprehensions) may read."""
+    names = set(code.co_names)
+    for c in code.co_consts:
+        if isinstance(c, types.CodeType):
+            names |= _names(c)
+    return names
+
+
+def _globals_read(fn: types.FunctionType) -> dict:
+    """The module-level variables of ``fn``'s module that its code reads (by name), except modules."""
+    g = fn.__globals__
+    return {k: g[k] for k in _names(fn.__code__) if k in g and not isinstance(g[k], types.ModuleType)
+            and not k.startswith("__")}
 
 
 def _cell_filled(cell) -> bool:

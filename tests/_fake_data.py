@@ -56,3 +56,19 @@ def train_on_batch(model, loss_fn, x, target, steps: int, lr: float) -> list[flo
         opt.step()
         losses.append(loss.item())
     return losses
+
+
+def export_real_copies(root, image_size: int = 24, n_seq: int = 2, frames_per_seq: int = 4):
+    """A small synthetic office written in the real layouts: ``(seven_root, cambridge_root)``,
+    ``<root>/seven/office`` (7-Scenes: training sequences 1..n_seq, test sequence 1001) and
+    ``<root>/cambridge/ShopFacade`` (Cambridge listings), ``frames_per_seq`` frames a sequence."""
+    from pathlib import Path
+
+    from apr_small.data import SyntheticScene, export_7scenes, export_cambridge
+
+    kw = dict(image_size=image_size, n_seq=n_seq, frames_per_seq=frames_per_seq)
+    scenes = [SyntheticScene("office", "train", **kw), SyntheticScene("office", "test", **dict(kw, n_seq=1))]
+    root = Path(root)
+    export_7scenes(scenes, root / "seven", scene="office")
+    export_cambridge(scenes, root / "cambridge", scene="ShopFacade")
+    return root / "seven", root / "cambridge"

@@ -17,11 +17,18 @@ A run is checkpointed under ``home_dir()/runs/<run_name>-<key>``, where the key 
 the whole configuration *and the source code that can change a result*
 (:func:`apr_small.runspec.code_version`): a chapter that asks for a run another chapter
 already trained in the same build (the PoseNet baseline, say) gets the same weights
-without training again, and a change to that code can never serve a stale model.
+without training again, and a change to that code can never serve a stale model. The
+configuration covers everything that can change the weights: the build callable (its code,
+arguments, closure and the globals it reads), the model's settings
+(:func:`apr_small.runspec.describe_model`) and initial weights, the data (a real dataset by
+the digest of its files), the loss and every argument of :func:`apr_small.train.fit`. A
+finished run's final weights are recorded (:data:`WEIGHTS_NAME` beside its checkpoint, and
+``weights`` in its result); a checkpoint whose weights differ from the record is refused.
 """
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,7 +39,7 @@ import torch.nn as nn
 from ..config import by_budget, home_dir, seed_everything
 from ..config import chapter as config_chapter
 from ..io import file_lock
-from ..runspec import code_version, spec_digest
+from ..runspec import code_version, describe_model, spec_digest, state_digest
 from ..runspec import describe as _describe  # one description of a run, shared with train.fit
 from . import protocols
 from .protocols import Protocol
@@ -40,7 +47,7 @@ from .protocols import Protocol
 __all__ = ["scene_data", "novel_data", "condition_data", "default_image_size", "RunPlan", "run_key", "plan_run",
            "train_plan", "train_and_evaluate", "RunResult", "protocol_plan", "protocol_run", "protocol_runs",
            "standard_run", "seed_runs", "seed_name", "baseline", "baseline_seeds", "HEADLINE_SEEDS",
-           "evaluate_novel"]
+           "evaluate_novel", "WEIGHTS_NAME", "remember_weights", "verify_weights"]
 
 
 def default_image_size() -> int:
@@ -60,7 +67,7 @@ def _split_kw(split: str, kw: dict) -> dict:
     return out
 
 
-def scene_data(scene: str, image_size: int | None = None, **kw):
+def scene_data(scene: str, image_size: int | None = None, depth: bool = True, **kw):
     """Train and test splits ``(train, test)`` of ``scene`` for the current budget.
 
     Uses :func:`apr_small.data.load_scene_for_chapter`, so ``APR_SEVEN_SCENES`` /
@@ -69,13 +76,14 @@ def scene_data(scene: str, image_size: int | None = None, **kw):
     test frames); smoke mode shortens them (3 x 16, 1 x 24). ``**kw`` goes to the
     training split (e.g. ``n_seq``, ``frames_per_seq`` for a learning curve, ``seed``);
     the test split is always the protocol's, so runs with other training sets are tested
-    on the same frames.
+    on the same frames. ``depth=False`` leaves a real 7-Scenes copy's depth maps unread (a model
+    that takes RGB only); a synthetic scene always renders depth.
     """
     from ..data import load_scene_for_chapter
 
     size = image_size or default_image_size()
-    train = load_scene_for_chapter(scene, "train", image_size=size, **_split_kw("train", kw))
-    test = load_scene_for_chapter(scene, "test", image_size=size, **_split_kw("test", kw))
+    train = load_scene_for_chapter(scene, "train", image_size=size, depth=depth, **_split_kw("train", kw))
+    test = load_scene_for_chapter(scene, "test", image_size=size, depth=depth, **_split_kw("test", kw))
     return train, test
 
 
@@ -140,8 +148,11 @@ class RunPlan:
     ``epochs`` and ``fit_kwargs`` are what :func:`apr_small.train.fit` is called with (with
     ``max_steps`` when the run is ``steps`` long); ``config`` describes everything that
     determines the result (:func:`apr_small.runspec.describe` of the data, the loss, the fit
-    settings and ``evaluate_fn``, plus the model's type and size, the seed, the length and
-    :func:`apr_small.runspec.code_version`) and ``key`` is :func:`run_key` of it.
+    settings, ``evaluate_fn`` and the build callable, plus the model's type and size, the
+    digests of its :func:`~apr_small.runspec.describe_model` and of its initial weights, the
+    seed, the length and :func:`apr_small.runspec.code_version`) and ``key`` is :func:`run_key`
+    of it. ``origin`` (the build's description and the initial weights' digest) is what
+    :func:`apr_small.train.fit` adds to its resume guard, so that guard and the key agree.
     """
 
     name: str
@@ -156,6 +167,7 @@ class RunPlan:
     evaluate_fn: Callable | None
     config: dict
     key: str
+    origin: dict
 
     def metrics(self, input_fn: Callable | None = None) -> dict:
         """The test metrics of ``model`` as it is now: ``evaluate_fn(model, test_set)``, else
@@ -215,12 +227,15 @@ def plan_run(
         fit_kwargs = dict(fit_kwargs, max_steps=n_steps)
     else:
         n_steps = epochs * steps_per_epoch(len(train_set), batch)
+    built_by = _describe(build)  # before build(): the globals it reads, as they are when it is asked for
     seed_everything(seed)
     model = build()
+    origin = {"build": built_by, "init": state_digest(model)}
     loss_fn = loss if loss is not None else HomoscedasticLoss()
     config = {
         "run": run_name, "model": type(model).__name__,
         "n_params": sum(p.numel() for p in model.parameters()),
+        "model_spec": spec_digest(describe_model(model)), "build": built_by, "init": origin["init"],
         "train": _describe(train_set), "test": _describe(test_set), "loss": _describe(loss_fn),
         "seed": seed, "epochs": epochs, "steps": n_steps, "fit": _describe(fit_kwargs), "code": code_version(),
     }
@@ -229,7 +244,7 @@ def plan_run(
     if hardware:
         config["hardware"] = _describe(hardware)
     return RunPlan(run_name, model, train_set, test_set, loss_fn, seed, epochs, n_steps, fit_kwargs, evaluate_fn,
-                   config, run_key(config))
+                   config, run_key(config), origin)
 
 
 def train_plan(plan: RunPlan, record: bool = True, progress: bool = False) -> RunResult:
@@ -240,6 +255,9 @@ def train_plan(plan: RunPlan, record: bool = True, progress: bool = False) -> Ru
     last step (a fixed schedule, no model selection on the test split). ``train_seconds`` is
     the training time of the run that produced the weights; ``from_cache`` says whether this
     call loaded them from the checkpoint of an identical finished run instead of training.
+    The final weights' digest is recorded (:func:`remember_weights`); a finished checkpoint whose
+    weights differ from that record or from the run's result raises
+    :class:`~apr_small.train.CheckpointError` (:func:`verify_weights`) and records nothing.
     """
     from ..train import fit
 
@@ -249,14 +267,18 @@ def train_plan(plan: RunPlan, record: bool = True, progress: bool = False) -> Ru
     with file_lock(home_dir() / "runs" / f".{plan.name}.lock"):
         start = time.perf_counter()
         history = fit(plan.model, plan.train_set, loss=plan.loss, epochs=plan.epochs, seed=plan.seed,
-                      checkpoint_dir=ckpt, progress=progress, **plan.fit_kwargs)
+                      checkpoint_dir=ckpt, progress=progress, origin=plan.origin, **plan.fit_kwargs)
         seconds = time.perf_counter() - start
-        metrics = plan.metrics()
         trained = history.time_s[-1] if history.time_s else seconds
         from_cache = history.resumed_at >= plan.epochs  # a finished checkpoint: nothing trained now
+        if from_cache:
+            weights = verify_weights(ckpt, plan.model, _recorded_weights(plan.name, plan.key))
+        else:
+            weights = remember_weights(ckpt, plan.model)
+        metrics = plan.metrics()
         if record:
-            _record(plan.name, plan.key, metrics, {k: v for k, v in plan.config.items() if k not in ("train", "test")},
-                    history, from_cache, trained)
+            config = {k: v for k, v in plan.config.items() if k not in ("train", "test")}
+            _record(plan.name, plan.key, metrics, dict(config, weights=weights), history, from_cache, trained)
     return RunResult(plan.name, plan.model, history, metrics, trained, from_cache, ckpt)
 
 
@@ -275,6 +297,60 @@ def train_and_evaluate(run_name: str, build: Callable[[], nn.Module], train_set,
     plan = plan_run(run_name, build, train_set, test_set, loss=loss, seed=seed, epochs=epochs, steps=steps,
                     evaluate_fn=evaluate_fn, **fit_kwargs)
     return train_plan(plan, record=record, progress=progress)
+
+
+#: the file beside a run's checkpoint that holds the digest of its final weights
+WEIGHTS_NAME = "weights.sha256"
+
+
+def remember_weights(checkpoint_dir: Path, model: nn.Module) -> str:
+    """Write ``checkpoint_dir/WEIGHTS_NAME``: the :func:`~apr_small.runspec.state_digest` of ``model``,
+    the weights a run finished with; return the digest."""
+    from ..io import atomic_write_text
+
+    digest = state_digest(model)
+    atomic_write_text(Path(checkpoint_dir) / WEIGHTS_NAME, digest + "\n")
+    return digest
+
+
+def verify_weights(checkpoint_dir: Path, model: nn.Module, recorded: str | None = None) -> str:
+    """The digest of ``model``, loaded from the finished checkpoint in ``checkpoint_dir``, after
+    checking it against the digest recorded when the run finished (:data:`WEIGHTS_NAME` there) and
+    against ``recorded`` (the ``weights`` of the run's result); return it.
+
+    A mismatch raises :class:`~apr_small.train.CheckpointError` naming the checkpoint: its weights
+    were changed after training (a file's own sha256 can be recomputed; this record is kept apart
+    from it). With no record at all (a checkpoint written by :func:`apr_small.train.fit` alone),
+    the digest is recorded now.
+    """
+    from ..train import CheckpointError
+
+    path = Path(checkpoint_dir) / WEIGHTS_NAME
+    digest = state_digest(model)
+    try:
+        stored = path.read_text().strip() or None
+    except FileNotFoundError:
+        stored = None
+    for what, expected in ((str(path), stored), ("the run's recorded result", recorded)):
+        if expected is not None and expected != digest:
+            raise CheckpointError(f"checkpoint {Path(checkpoint_dir) / 'last.pt'} of a finished run holds weights "
+                                  f"(sha256 {digest}) other than those it finished with ({what}: {expected}): it "
+                                  "was changed after training, and is not used. Delete the folder "
+                                  f"{checkpoint_dir} to train the run again.")
+    if stored is None:
+        remember_weights(checkpoint_dir, model)
+    return digest
+
+
+def _recorded_weights(run_name: str, key: str) -> str | None:
+    """The ``weights`` of run ``run_name``'s recorded result, when it records the run ``key``."""
+    from .results import load_result
+
+    try:
+        config = load_result(run_name).get("config", {})
+    except (FileNotFoundError, ValueError):
+        return None
+    return config.get("weights") if config.get("key") == key else None
 
 
 def _record(run_name: str, key: str, metrics: dict, config: dict, history, from_cache: bool, trained: float) -> None:
@@ -363,8 +439,9 @@ def protocol_plan(family: str | Protocol, scene: str, seed: int = 0, image_size:
     learning rate, batch, input and length, and scored with its ``evaluate_fn``.
     """
     row = family if isinstance(family, Protocol) else protocols.protocol(family)
-    frames, test = scene_data(scene, image_size=image_size)
-    return plan_run(seed_name(row.stem(scene), seed), row.build, row.sampler.train(frames, seed),
+    frames, test = scene_data(scene, image_size=image_size, depth=row.in_channels > 3)
+    build = functools.partial(row.build, "tiny", None)  # as the command line's --size tiny builds it
+    return plan_run(seed_name(row.stem(scene), seed), build, row.sampler.train(frames, seed),
                     row.sampler.test(test), loss=row.loss(frames), seed=seed, steps=row.n_steps(),
                     evaluate_fn=row.evaluate_fn, **row.fit_kwargs())
 

@@ -13,7 +13,9 @@ the on-disk layouts of the benchmarks; :func:`export_7scenes` and
 :func:`export_cambridge` write a synthetic scene in those layouts, so the loaders are
 tested on real files.
 
-Modules: :mod:`.formats` (pose/depth files, Cambridge lines, intrinsics),
+Modules: :mod:`.formats` (pose/depth files, Cambridge lines, intrinsics), :mod:`.files`
+(every image of a real dataset checked and hashed once, cached), :mod:`.splits` (random frame
+splits; the leakage check between a real dataset's splits),
 :mod:`.synthetic` (rendered scenes), :mod:`.real` (7-Scenes, Cambridge),
 :mod:`.export` (write synthetic data in the real layouts), :mod:`.augment`,
 :mod:`.samplers` (sequence windows, multi-view graphs), :mod:`.chapter` (which dataset a
@@ -27,6 +29,7 @@ from .formats import (CAMBRIDGE_LAYOUT, SEVEN_SCENES_LAYOUT, T_wc_to_cambridge, 
                       depth_png_to_metres, metres_to_depth_png, parse_cambridge_line, read_pose_txt, resize_item,
                       seven_scenes_intrinsics, write_pose_txt)
 from .real import CambridgeLandmarks, SevenScenes
+from .splits import SplitLeakageWarning
 from .samplers import MultiViewDataset, SequenceDataset, sequence_windows
 from .synthetic import DATA_VERSION, SyntheticScene, definition_hash
 
@@ -36,4 +39,5 @@ __all__ = [
     "check_rigid", "read_pose_txt", "write_pose_txt", "parse_cambridge_line", "cambridge_to_T_wc",
     "T_wc_to_cambridge", "depth_png_to_metres", "metres_to_depth_png", "resize_item", "seven_scenes_intrinsics",
     "REAL_SCENE_MAP", "DATA_VERSION", "definition_hash", "SEVEN_SCENES_LAYOUT", "CAMBRIDGE_LAYOUT",
+    "SplitLeakageWarning",
 ]

@@ -20,22 +20,25 @@ REAL_SCENE_MAP = {
 }
 
 
-def load_scene_for_chapter(name: str, split: str, image_size=64, **kw):
+def load_scene_for_chapter(name: str, split: str, image_size=64, depth: bool = True, **kw):
     """The dataset a chapter uses for scene ``name``: synthetic unless a real copy is configured.
 
     With ``APR_SEVEN_SCENES=/path/to/7scenes`` the indoor scenes (office, fire, stairs, heads)
     load the real 7-Scenes scene of the same name; with ``APR_CAMBRIDGE=/path`` ``street``
     loads ShopFacade and ``dynamic`` KingsCollege (pedestrians, changing light). ``**kw``
     goes to :class:`SyntheticScene` only, except ``augment`` (an item augmentation such as
-    :class:`~apr_small.data.augment.RollAugment`), which a real dataset applies too.
+    :class:`~apr_small.data.augment.RollAugment`), which a real dataset applies too. ``depth``:
+    whether a real 7-Scenes copy loads its depth maps (``False`` for a model that takes RGB only:
+    they are then neither checked nor read); a synthetic scene always renders depth.
     """
     if name not in REAL_SCENE_MAP:
         raise ValueError(f"unknown scene {name!r}; known scenes: {', '.join(list_scenes())}")
     real = real_scene(name)
     if real is not None:
         env, root, scene = real
-        cls = SevenScenes if env == "APR_SEVEN_SCENES" else CambridgeLandmarks
-        return cls(root, scene, split, image_size=image_size, augment=kw.get("augment"))
+        if env == "APR_SEVEN_SCENES":
+            return SevenScenes(root, scene, split, image_size=image_size, augment=kw.get("augment"), depth=depth)
+        return CambridgeLandmarks(root, scene, split, image_size=image_size, augment=kw.get("augment"))
     return SyntheticScene(name, split, image_size=image_size, **kw)
 
 

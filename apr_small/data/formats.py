@@ -92,8 +92,16 @@ def metres_to_depth_png(depth_m) -> np.ndarray:
     return mm.astype(np.uint16)
 
 
+#: how far from 1 the norm of a Cambridge quaternion may be (the files give 6 or more decimals, so a
+#: unit quaternion written out is within 1e-5; a norm of 1.5 renormalised would move a label by up to 30 deg)
+QUAT_NORM_TOL = 1e-3
+
+
 def parse_cambridge_line(line: str, where: str = "line") -> tuple[str, torch.Tensor, torch.Tensor]:
-    """Parse ``'seqN/frameNNNNN.png X Y Z W P Q R'`` -> (image path, centre (3,), q_cw (4,) wxyz)."""
+    """Parse ``'seqN/frameNNNNN.png X Y Z W P Q R'`` -> (image path, centre (3,), q_cw (4,) wxyz).
+
+    A quaternion whose norm is off 1 by more than :data:`QUAT_NORM_TOL` raises ``ValueError``
+    naming ``where`` (the file and line)."""
     parts = line.split()
     if len(parts) != 8:
         raise ValueError(f"{where}: expected 'image X Y Z W P Q R' (8 fields), got {len(parts)}: {line.strip()!r}")
@@ -102,8 +110,11 @@ def parse_cambridge_line(line: str, where: str = "line") -> tuple[str, torch.Ten
     except ValueError:
         raise ValueError(f"{where}: pose fields must be numbers, got {line.strip()!r}") from None
     q = torch.tensor(vals[3:], dtype=torch.float64)
-    if not 0.5 < q.norm().item() < 1.5:
-        raise ValueError(f"{where}: the quaternion W P Q R has norm {q.norm().item():.3f}, expected about 1")
+    norm = q.norm().item()
+    if not abs(norm - 1.0) <= QUAT_NORM_TOL:  # NaN fails too
+        raise ValueError(f"{where}: the quaternion W P Q R = {' '.join(parts[4:])} has norm {norm:.6g}; a unit "
+                         f"quaternion is expected (|norm - 1| <= {QUAT_NORM_TOL:g}): it is not renormalised, which "
+                         "would move the label")
     return parts[0], torch.tensor(vals[:3], dtype=torch.float64), q
 
 
@@ -123,15 +134,6 @@ def T_wc_to_cambridge(T_wc) -> tuple[torch.Tensor, torch.Tensor]:
     """Inverse of :func:`cambridge_to_T_wc`: (centre (3,), q_cw (4,) wxyz with w >= 0)."""
     T = torch.as_tensor(T_wc, dtype=torch.float64)
     return T[:3, 3].clone(), quat_normalize(quat_conj(matrix_to_quat(T[:3, :3])))
-
-
-def png_size(path) -> tuple[int, int] | None:
-    """(H, W) of a PNG file from its header (no decoding), or ``None`` when it is not a PNG."""
-    with open(path, "rb") as f:
-        head = f.read(24)
-    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
-        return None
-    return int.from_bytes(head[20:24], "big"), int.from_bytes(head[16:20], "big")
 
 
 def seven_scenes_intrinsics(height: int = 480, width: int = 640) -> torch.Tensor:

@@ -1,4 +1,12 @@
-"""Random frame splits: the evaluation protocol of papers that split a scene's frames at random.
+"""Splits of a scene's frames: random frame splits, and the check that a test split does not repeat training frames.
+
+:func:`warn_repeats` is what the real loaders (:mod:`apr_small.data.real`) run when a test
+split is built: a test image that is a byte copy of a training image, or a test pose that is
+a training pose, would report "test" errors on training frames (chapter 10's split-leakage
+lesson); it warns with :class:`SplitLeakageWarning`, naming the files. (A sequence or image
+listed in both split files is refused by the loaders themselves.)
+
+Random frame splits: the evaluation protocol of papers that split a scene's frames at random.
 
 The course tests on *other trajectories* than it trains on (the sequence split of
 :class:`apr_small.data.SyntheticScene`). Some papers (CoHatNet, Sec. 4: a random 5-fold
@@ -10,9 +18,11 @@ measure what it does to the numbers.
 
 from __future__ import annotations
 
+import warnings
+
 import torch
 
-__all__ = ["FrameSubset", "random_frame_split"]
+__all__ = ["FrameSubset", "random_frame_split", "SplitLeakageWarning", "warn_repeats", "pose_key"]
 
 
 class FrameSubset(torch.utils.data.Dataset):
@@ -75,3 +85,49 @@ def random_frame_split(dataset, test_fraction: float = 0.2, seed: int = 0) -> tu
     test_idx = perm[:n_test].sort().values
     train_idx = perm[n_test:].sort().values
     return FrameSubset(dataset, train_idx), FrameSubset(dataset, test_idx)
+
+
+# ----------------------------------------------------------------------------- leakage
+
+
+class SplitLeakageWarning(UserWarning):
+    """A test split repeats training frames (the same image bytes, or the same pose)."""
+
+
+def pose_key(T_wc) -> tuple:
+    """A hashable key of a pose (4, 4): its top three rows rounded to 1e-6 (the same pose written
+    twice, in any of the datasets' text formats, gives the same key)."""
+    T = torch.as_tensor(T_wc, dtype=torch.float64)[:3]
+    return tuple(round(float(v), 6) + 0.0 for v in T.flatten())  # + 0.0: -0.0 and 0.0 alike
+
+
+def _examples(pairs: list[tuple[str, str]], n: int = 3) -> str:
+    more = f" and {len(pairs) - n} more" if len(pairs) > n else ""
+    return "; ".join(f"{a} = {b}" for a, b in pairs[:n]) + more
+
+
+def warn_repeats(test: list[tuple[str, str, tuple]], train: list[tuple[str, str, tuple]], where: str) -> int:
+    """Warn (:class:`SplitLeakageWarning`) when test frames repeat training frames; return how many do.
+
+    ``test`` and ``train``: one ``(file name, content sha256, pose key)`` per frame (:func:`pose_key`;
+    ``None`` for an unknown one); ``where`` names the split files in the message. A frame counts
+    once, by content when its image is a byte copy, else by pose. Each file is hashed once, by
+    the loader that reads it (:func:`apr_small.data.files.scan_files`).
+    """
+    by_sha = {sha: name for name, sha, _ in train if sha}
+    by_pose = {pose: name for name, _, pose in train if pose is not None}
+    copies, poses = [], []
+    for name, sha, pose in test:
+        if sha and sha in by_sha:
+            copies.append((name, by_sha[sha]))
+        elif pose is not None and pose in by_pose:
+            poses.append((name, by_pose[pose]))
+    if copies:
+        warnings.warn(f"{where}: {len(copies)} of {len(test)} test images are byte copies of training images "
+                      f"(test = training: {_examples(copies)}); the test errors would be measured on training "
+                      "frames", SplitLeakageWarning, stacklevel=3)
+    if poses:
+        warnings.warn(f"{where}: {len(poses)} of {len(test)} test frames have exactly the pose of a training frame "
+                      f"(test = training: {_examples(poses)}); is a training sequence in the test split?",
+                      SplitLeakageWarning, stacklevel=3)
+    return len(copies) + len(poses)
