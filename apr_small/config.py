@@ -3,14 +3,17 @@
 ``APR_BUDGET`` selects how much work a chapter does:
 
 * ``smoke``: a few seconds per chapter (used by the tests),
-* ``book``: the default, at most about four minutes per chapter on a 2-core CPU,
+* ``book``: the default, what the built book shows: the whole cold build is planned to stay
+  within 25 minutes on a 2-core CPU (the build report gives each chapter's time and its cost in
+  reference steps, :mod:`apr_small.course.speed`),
 * ``full``: bigger images and longer training, for a GPU or a patient reader.
 
 ``APR_SMALL_HOME`` (default ``~/.cache/apr_small``) holds data and caches;
 ``APR_RESULTS_DIR`` (default ``<repo>/_build/results``) holds the JSON of every run;
 ``APR_SEVEN_SCENES`` / ``APR_CAMBRIDGE`` point at local copies of the real datasets
 (:func:`real_root`); ``APR_CHAPTER`` names the chapter being executed (set by the book's
-chapter runner for the kernel, :func:`chapter`); ``WORLD_SIZE``, ``RANK`` and ``LOCAL_RANK``
+chapter runner for the kernel, :func:`chapter`); ``APR_GRADE_RECORD`` is set only inside the
+grading sandbox (:func:`grade_record`); ``WORLD_SIZE``, ``RANK`` and ``LOCAL_RANK``
 are torchrun's (:func:`dist_env`).
 A variable that is set but empty (or only white space) counts as unset, so
 ``APR_SMALL_HOME=""`` means the default folder, not the current directory; a leading
@@ -47,9 +50,11 @@ def _env(name: str) -> str | None:
 
 
 def _check_budget(name: str, source: str) -> str:
+    """``name`` as a budget (case and surrounding space ignored); ``ValueError`` naming ``source``
+    (the variable or argument it came from) and the allowed values otherwise."""
     name = name.strip().lower()
     if name not in BUDGETS:
-        raise ValueError(f"{source}={name!r} is not one of {BUDGETS}")
+        raise ValueError(f"{source}={name!r} is not a budget; use one of {', '.join(BUDGETS)}")
     return name
 
 
@@ -136,6 +141,17 @@ def chapter() -> str | None:
     return _env("APR_CHAPTER")
 
 
+def grade_record() -> Path | None:
+    """The grading record file (``$APR_GRADE_RECORD``), or None outside grading.
+
+    Set only inside the grading sandbox (:mod:`apr_small.booktools.student.sandbox`): there a
+    checker does not judge, it appends what the student's function returned on its inputs
+    to this file (:mod:`apr_small.exercises.record`), and the grader judges it outside.
+    """
+    value = _env("APR_GRADE_RECORD")
+    return Path(value).expanduser() if value else None
+
+
 @dataclass(frozen=True)
 class DistEnv:
     """What torchrun says about this process: ``rank``, ``world_size`` and ``local_rank``."""
@@ -185,14 +201,27 @@ def child_env(base: Mapping[str, str] | None = None, **overrides: str | int | Pa
     return env
 
 
+#: the largest seed: torch stores a seed as a 64-bit integer, and a run adds its epoch to it
+MAX_SEED = 2**32 - 1  # NumPy takes 32-bit seeds: a larger one would repeat a smaller one's numbers
+
+
+def check_seed(seed, source: str = "seed") -> int:
+    """``seed`` if it is an integer in ``0 .. MAX_SEED``; ``ValueError`` naming ``source`` and the range otherwise."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= int(seed) <= MAX_SEED:
+        raise ValueError(f"{source}={seed!r} is not a seed; use an integer from 0 to {MAX_SEED} (2**32 - 1)")
+    return int(seed)
+
+
 def seed_everything(seed: int) -> torch.Generator:
     """Seed Python, NumPy and torch; return a torch ``Generator`` seeded with ``seed``.
 
+    ``seed``: an integer in ``0 .. MAX_SEED`` (:func:`check_seed`; ``ValueError`` otherwise).
     Also switches torch to deterministic algorithms where they exist, so the same seed
     gives the same numbers on every run of the same machine.
     """
+    seed = check_seed(seed)
     random.seed(seed)
-    np.random.seed(seed % (2**32))
+    np.random.seed(seed)
     torch.manual_seed(seed)
     torch.use_deterministic_algorithms(True, warn_only=True)
     return torch.Generator().manual_seed(seed)

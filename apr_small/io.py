@@ -2,11 +2,14 @@
 
 :func:`atomic_write` writes results, checkpoints and scene caches alike: a reader sees the
 old file or the new one, never a mixture. :func:`file_lock` lets chapters executed in
-parallel wait for each other's scene or training run instead of doing it twice.
+parallel wait for each other's scene or training run instead of doing it twice;
+:func:`exclusive_lock` refuses at once instead, naming the holder (the training command
+holds one on its run for the run's whole life).
 """
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import os
 import re
@@ -14,13 +17,18 @@ import socket
 import tempfile
 import time
 from contextlib import contextmanager
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, BinaryIO, Callable, Iterator
 
-__all__ = ["atomic_write", "atomic_write_text", "file_lock", "remove_stale_temporaries", "STALE_TMP_AGE_S"]
+__all__ = ["atomic_write", "atomic_write_text", "file_lock", "exclusive_lock", "LockHeld", "remove_stale_temporaries",
+           "STALE_TMP_AGE_S", "NO_SPACE"]
 
-#: a temporary file of :func:`atomic_write` untouched for this long is stale, whoever wrote it
+#: a temporary file of :func:`atomic_write` whose writer cannot be asked (another host, or no pid in its
+#: name) is stale when nobody holds its lock and it has not been modified for this long
 STALE_TMP_AGE_S = 3600.0
+#: the ``errno`` values of a full disk or an exhausted quota
+NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
 _HOST = hashlib.sha256(socket.gethostname().encode()).hexdigest()[:8]
 _TMP_MIDDLE = re.compile(r"^(?P<host>[0-9a-f]{8})-(?P<pid>[0-9]+)\.[A-Za-z0-9_]+$")
 
@@ -49,13 +57,39 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+def _unlocked(p: Path) -> bool:
+    """Whether nobody holds the ``flock`` of the file ``p`` (its writer is gone); False where it
+    cannot be asked (no ``fcntl``, or the file cannot be opened)."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - Windows
+        return False
+    try:
+        fd = os.open(p, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        return False
+    finally:
+        os.close(fd)  # also releases the lock just taken
+    return True
+
+
 def remove_stale_temporaries(path: Path) -> list[Path]:
     """Remove the temporary files ``.<name>.<host>-<pid>.<random>.tmp`` that :func:`atomic_write`
     left beside ``path`` when its writer was killed; return the removed paths.
 
-    A temporary is stale when its writer ran on this host and is no longer alive, or when
-    it has not been modified for :data:`STALE_TMP_AGE_S` seconds (a writer on another host
-    sharing the folder, or a file of an older apr_small without the pid in its name).
+    Only a temporary whose writer is gone is removed, never one by its age alone (a clock
+    step or a slow writer must not lose a live writer's file):
+
+    * written on this host (the host's hash in the name): its writer's pid is no longer alive;
+    * written on another host, or by an older apr_small without the pid in the name: nobody
+      holds its lock (a writer holds an ``flock`` on its temporary until the file is in
+      place; over NFS that lock is seen by every host) *and* it has not been modified for
+      :data:`STALE_TMP_AGE_S` seconds (the moment between creating the file and locking it).
+
     Temporaries of other targets and of writers still running are left alone.
     """
     path = Path(path)
@@ -73,12 +107,15 @@ def remove_stale_temporaries(path: Path) -> list[Path]:
         old_style = re.fullmatch(r"[A-Za-z0-9_]{8}", middle) is not None  # tempfile's own random name
         if m is None and not old_style:
             continue  # the temporary of another target, e.g. ".a.json.x.<...>.tmp" of "a.json.x"
-        try:
-            age = time.time() - p.stat().st_mtime
-        except OSError:
-            continue
-        dead = m is not None and m["host"] == _HOST and not _pid_alive(int(m["pid"]))
-        if dead or age > STALE_TMP_AGE_S:
+        if m is not None and m["host"] == _HOST:
+            stale = not _pid_alive(int(m["pid"]))
+        else:
+            try:
+                age = time.time() - p.stat().st_mtime
+            except OSError:
+                continue
+            stale = age > STALE_TMP_AGE_S and _unlocked(p)
+        if stale:
             try:
                 p.unlink()
                 removed.append(p)
@@ -94,20 +131,34 @@ def atomic_write(path: Path, write: Callable[[BinaryIO], Any]) -> Path:
 
     The file gets the mode of a newly created file, ``0o666 & ~umask`` (0644 under umask
     022), not ``mkstemp``'s 0600, so a shared cache or results folder stays readable. The
-    temporary is named ``.<name>.<host>-<pid>.<random>.tmp``; stale ones of the same target,
-    left by a killed writer, are removed first (:func:`remove_stale_temporaries`).
+    temporary is named ``.<name>.<host>-<pid>.<random>.tmp`` and its writer holds an ``flock``
+    on it until it has replaced ``path``; stale ones of the same target, left by a killed
+    writer, are removed first (:func:`remove_stale_temporaries`). A full disk or quota
+    (:data:`NO_SPACE`) raises ``OSError`` with that errno and ``filename`` ``path``.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.{_HOST}-{os.getpid()}.", suffix=".tmp")
     try:
+        import fcntl
+    except ImportError:  # pragma: no cover - Windows: no lock, and an open file cannot be replaced
+        fcntl = None
+    try:
         with os.fdopen(fd, "wb") as f:
+            if fcntl is not None:
+                fcntl.flock(f.fileno(), fcntl.LOCK_EX)  # held until closed: after os.replace
             os.fchmod(f.fileno(), 0o666 & ~_umask())
             write(f)
-        os.replace(tmp, path)
-    except BaseException:
+            f.flush()
+            if fcntl is not None:
+                os.replace(tmp, path)
+        if fcntl is None:  # pragma: no cover
+            os.replace(tmp, path)
+    except BaseException as err:
         Path(tmp).unlink(missing_ok=True)
+        if isinstance(err, OSError) and err.errno in NO_SPACE and err.filename is None:
+            raise OSError(err.errno, err.strerror or os.strerror(err.errno), str(path)) from err
         raise
     return path
 
@@ -136,6 +187,70 @@ def file_lock(path: Path) -> Iterator[Path]:
             yield path
         finally:
             fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
+
+class LockHeld(RuntimeError):
+    """:func:`exclusive_lock` found the lock held: ``path`` and ``holder`` (what the holder wrote
+    into the lock file: its pid, host and start time; empty if it had not written it yet)."""
+
+    def __init__(self, path: Path, holder: str):
+        self.path, self.holder = Path(path), holder
+        super().__init__(f"{path} is locked by {holder or 'another process'}")
+
+
+def _holder_text() -> str:
+    started = datetime.now(timezone.utc).astimezone().isoformat(timespec="seconds")
+    return f"pid {os.getpid()} on host {socket.gethostname()}, started {started}"
+
+
+@contextmanager
+def exclusive_lock(path: Path) -> Iterator[Path]:
+    """Hold an exclusive lock on ``path`` while the block runs, or raise :class:`LockHeld` at once.
+
+    The lock file holds one line naming its holder (pid, host, start time), which the
+    error of a second process quotes. It is ``fcntl.flock``, released by the operating
+    system when the holder exits, even if it is killed; the holder removes the file when
+    the block ends, and a process that locked a file just removed tries the new one, so two
+    processes never both hold ``path``. Where ``fcntl`` does not exist (Windows) the block
+    runs unlocked.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - Windows
+        yield path
+        return
+    while True:
+        f = open(path, "a+")
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as err:
+            f.seek(0)
+            holder = f.read().strip()
+            f.close()
+            if err.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                raise LockHeld(path, holder) from None
+            raise
+        try:
+            same = os.path.samestat(os.fstat(f.fileno()), os.stat(path))
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        f.close()  # locked a file its holder had just removed: lock the one at ``path`` now
+    try:
+        f.seek(0)
+        f.truncate()
+        f.write(_holder_text() + "\n")
+        f.flush()
+        yield path
+    finally:
+        try:
+            path.unlink()
+        except OSError:
+            pass
+        f.close()
 
 
 def atomic_write_text(path: Path, text: str) -> None:

@@ -34,7 +34,7 @@ def test_empty_environment_variables_mean_the_defaults(tmp_path, monkeypatch):
 def test_run_chapter_validates_a_budget_from_the_environment(monkeypatch, capsys):
     ran = []
     envs = []
-    monkeypatch.setattr(run_chapter, "execute", lambda path, out, env: ran.append(path) or envs.append(env) or 0.0)
+    monkeypatch.setattr(run_chapter, "execute", lambda path, out, env, **kw: ran.append(path) or envs.append(env) or 0.0)
     monkeypatch.setenv("APR_BUDGET", "bogus")
     with pytest.raises(SystemExit) as err:
         run_chapter.main(["chapters/01_rotations.md"])
@@ -106,6 +106,18 @@ def test_parallel_execution_summary_reaches_the_build_report(tmp_path):
     assert "No record" in execution_sentence(None)
 
 
+def test_build_report_converts_seconds_into_reference_steps():
+    from apr_small.booktools.sphinx.runs import reference_steps, speed_index, speed_sentence
+    from apr_small.course.results import save_result
+
+    assert reference_steps(10.0, None) == "–" and "No speed index" in speed_sentence(None)
+    save_result("speed_index", {"reference_step_ms": 40.0, "conv_peak_gflops_1t": 30.0, "conv_peak_gflops_2t": 55.0})
+    index = speed_index()
+    assert reference_steps(400.0, index) == "10.0k"          # 400 s / 0.040 s = 10,000 steps
+    text = speed_sentence(index, 800.0)
+    assert "40.0 ms per reference step" in text and "800 s of execution are 20.0k reference steps" in text
+
+
 def test_a_chapter_keeps_its_threads_when_it_is_retried():
     """run_parallel asks chapter_threads for first tries and retries alike: two chapters at a time
     train at one thread each, the chapters run last alone at the default."""
@@ -116,3 +128,15 @@ def test_a_chapter_keeps_its_threads_when_it_is_retried():
 
     source = inspect.getsource(run_chapter.run_parallel)
     assert source.count("threads_of[") == 2 and "None, cache is not None" not in source
+
+
+def test_build_report_bench_rows_give_reference_steps_and_errors():
+    from apr_small.booktools.sphinx.runs import bench_rows
+
+    table = {"speed": {"reference_step_ms": 40.0},
+             "rows": [{"family": "canet", "images_per_step": 32, "gflop_per_step": 2.0, "ms_per_step_1t": 100.0,
+                       "ms_per_step_2t": 60.0, "gflops_1t": 20.0, "peak_fraction_1t": 0.5, "peak_fraction_2t": 0.4},
+                      {"family": "mvgnn", "error": "RuntimeError: boom"}]}
+    rows = bench_rows(table)
+    assert rows[0] == ["canet", "32", "2.00", "100.0", "2.50", "60.0", "20.0", "50 %", "40 %"]
+    assert rows[1][:2] == ["mvgnn", "RuntimeError: boom"] and len(rows[1]) == len(rows[0])

@@ -21,6 +21,13 @@ fill the gaps at the end.
 build reads (``execute_notebooks: cache`` in ``_config.yml``), keyed as MyST-NB keys it, so
 ``jupyter-book build`` renders these outputs instead of executing the chapters again.
 ``make book`` empties that cache first: every build executes every chapter.
+
+``--timeout SECONDS`` is the cell timeout (default :data:`CELL_TIMEOUT_S`): a cell that runs
+longer fails its chapter with :class:`ChapterTimeout`, which names the cell (its index, its
+line in the ``.md`` and its first lines). A chapter that failed otherwise is executed once
+more, alone, after the others; one that timed out is not (a hang does not go away when run
+again). Every chapter path is checked before any chapter runs. Exit status: 0 every chapter
+ran, 1 a chapter failed or timed out, 2 bad arguments (a missing chapter, a bad budget).
 """
 
 from __future__ import annotations
@@ -69,26 +76,51 @@ def _book_root(path: Path) -> Path:
 CELL_TIMEOUT_S = 1800
 
 
-def execute(path: Path, out_dir: Path, timeout: int = CELL_TIMEOUT_S, nb=None, env: dict | None = None) -> float:
+class ChapterTimeout(TimeoutError):
+    """A cell of a chapter ran past the cell timeout. The message names the chapter, the cell (its
+    index in the notebook, its line in the ``.md`` where known) and its first lines."""
+
+
+def _timeout_message(path: Path, nb, index: int | None, timeout: float) -> str:
+    if index is None:
+        return f"{path}: a cell ran past the cell timeout of {timeout:g} s (--timeout)"
+    cell = nb.cells[index]
+    lines = cell.source.strip().splitlines()
+    head = "\n".join(f"    {line}" for line in lines[:4]) + ("\n    ..." if len(lines) > 4 else "")
+    source_map = nb.metadata.get("source_map")
+    where = f", line {source_map[index] + 1} of the file" if source_map and index < len(source_map) else ""
+    n_code = sum(c.cell_type == "code" for c in nb.cells[: index + 1])
+    return (f"{path}: cell {index} (code cell {n_code}{where}) ran past the cell timeout of {timeout:g} s "
+            f"(--timeout); it was still running, and it starts:\n{head}")
+
+
+def execute(path: Path, out_dir: Path, timeout: float = CELL_TIMEOUT_S, nb=None, env: dict | None = None) -> float:
     """Execute one MyST notebook; return the wall time in seconds (raises on any cell error).
 
     ``nb``: the notebook already read (:func:`read_chapter`); executed in place. ``env``: the
-    kernel's environment (default :func:`chapter_env` at the active budget).
+    kernel's environment (default :func:`chapter_env` at the active budget). A cell that runs
+    longer than ``timeout`` seconds raises :class:`ChapterTimeout` naming it.
     """
     import jupytext
     import nbformat
     from nbclient import NotebookClient
+    from nbclient.exceptions import CellTimeoutError
 
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no chapter at {path}")
     if nb is None:
         nb = jupytext.read(path)
+    running: dict = {}
     start = time.perf_counter()
     # record_timing=False: no timing metadata in the cells, which the jupyter-cache key includes
-    NotebookClient(nb, timeout=timeout, kernel_name="python3", record_timing=False,
-                   resources={"metadata": {"path": str(path.parent.resolve())}}).execute(
-        env=env if env is not None else chapter_env(path, budget()))
+    client = NotebookClient(nb, timeout=timeout, kernel_name="python3", record_timing=False,
+                            resources={"metadata": {"path": str(path.parent.resolve())}},
+                            on_cell_start=lambda cell, cell_index: running.update(index=cell_index))
+    try:
+        client.execute(env=env if env is not None else chapter_env(path, budget()))
+    except CellTimeoutError:
+        raise ChapterTimeout(_timeout_message(path, nb, running.get("index"), timeout)) from None
     seconds = time.perf_counter() - start
     out_dir.mkdir(parents=True, exist_ok=True)
     nbformat.write(nb, out_dir / f"{path.stem}.ipynb")
@@ -102,18 +134,23 @@ def chapter_env(path: Path, budget_name: str, threads: int | None = None) -> dic
     return child_env(APR_BUDGET=budget_name, APR_CHAPTER=Path(path).stem, OMP_NUM_THREADS=threads)
 
 
-def _execute_job(path: str, out_dir: str, budget_name: str, threads: int | None, for_cache: bool):
-    """Worker of ``--jobs``: execute one chapter; return (path, seconds, notebook JSON or None, error)."""
+def _execute_job(path: str, out_dir: str, budget_name: str, threads: int | None, for_cache: bool,
+                 timeout: float = CELL_TIMEOUT_S):
+    """Worker of ``--jobs``: execute one chapter; return (path, seconds, notebook JSON or None, error,
+    whether it timed out)."""
     import traceback
 
     import nbformat
 
     try:
         nb = read_chapter(Path(path)) if for_cache else None   # None: execute reads it with jupytext
-        seconds = execute(Path(path), Path(out_dir), nb=nb, env=chapter_env(Path(path), budget_name, threads))
-        return path, seconds, nbformat.writes(nb) if for_cache else None, None
+        seconds = execute(Path(path), Path(out_dir), timeout=timeout, nb=nb,
+                          env=chapter_env(Path(path), budget_name, threads))
+        return path, seconds, nbformat.writes(nb) if for_cache else None, None, False
+    except ChapterTimeout as err:  # the cell that hung says more than a traceback
+        return path, 0.0, None, str(err), True
     except Exception:  # reported by the parent, which fails the whole run
-        return path, 0.0, None, traceback.format_exc()
+        return path, 0.0, None, traceback.format_exc(), False
 
 
 def chapter_threads(chapters: list[Path], jobs: int, last: set[Path] | None = None) -> dict[Path, int | None]:
@@ -125,11 +162,14 @@ def chapter_threads(chapters: list[Path], jobs: int, last: set[Path] | None = No
 
 
 def run_parallel(chapters: list[Path], out_dir: Path, budget_name: str, jobs: int,
-                 cache_dir: Path | None = None, last: set[Path] | None = None) -> dict[Path, float]:
+                 cache_dir: Path | None = None, last: set[Path] | None = None,
+                 timeout: float = CELL_TIMEOUT_S) -> dict[Path, float]:
     """Execute ``chapters`` ``jobs`` at a time (one thread each); those in ``last`` afterwards, alone.
 
     With ``cache_dir``, each executed notebook is stored in that jupyter-cache, keyed as MyST-NB
-    keys it. Raises ``RuntimeError`` naming every chapter that failed, after all have run.
+    keys it. ``timeout``: the cell timeout. A chapter that fails is executed once more, alone,
+    after the others, unless it timed out. Raises ``RuntimeError`` naming every chapter that
+    failed, after all have run.
     """
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
@@ -150,7 +190,7 @@ def run_parallel(chapters: list[Path], out_dir: Path, budget_name: str, jobs: in
     seconds: dict[Path, float] = {}
     failed: list[str] = []
 
-    def collect(path, secs, nb_json, error):
+    def collect(path, secs, nb_json, error, timed_out=False):
         if error is not None:
             failed.append(f"{path}:\n{error}")
             print(f"{path}: FAILED", flush=True)
@@ -177,19 +217,21 @@ def run_parallel(chapters: list[Path], out_dir: Path, budget_name: str, jobs: in
             continue
         with ProcessPoolExecutor(max_workers=min(workers, len(group)), mp_context=spawn,
                                  max_tasks_per_child=1) as pool:
-            futures = [pool.submit(_execute_job, str(c), str(out_dir), budget_name, threads_of[c], cache is not None)
-                       for c in group]
+            futures = [pool.submit(_execute_job, str(c), str(out_dir), budget_name, threads_of[c], cache is not None,
+                                   timeout) for c in group]
             for future in as_completed(futures):
-                path, secs, nb_json, error = future.result()
-                if error is not None and Path(path) not in retry:
+                path, secs, nb_json, error, timed_out = future.result()
+                if timed_out:
+                    print(f"{error}\n{path}: timed out; not run again (a hang does not go away)", flush=True)
+                elif error is not None and Path(path) not in retry:
                     print(f"{path}: failed; it runs again, alone, after the others:\n{error}", flush=True)
                     retry.append(Path(path))
                     continue
-                collect(path, secs, nb_json, error)
+                collect(path, secs, nb_json, error, timed_out)
     for path in retry:
         with ProcessPoolExecutor(max_workers=1, mp_context=spawn, max_tasks_per_child=1) as pool:
             collect(*pool.submit(_execute_job, str(path), str(out_dir), budget_name, threads_of[path],
-                                 cache is not None).result())
+                                 cache is not None, timeout).result())
     if failed:
         raise RuntimeError(f"{len(failed)} chapter(s) failed:\n\n" + "\n\n".join(failed))
     return seconds
@@ -205,7 +247,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--budget", choices=BUDGETS, default=None,
                         help="default: $APR_BUDGET, or book when it is unset or empty")
     parser.add_argument("--out", type=Path, default=Path("_build/executed"))
+    parser.add_argument("--timeout", type=float, default=CELL_TIMEOUT_S, metavar="SECONDS",
+                        help="seconds one cell may run before its chapter fails, naming the cell; a chapter that "
+                             "timed out is not run again (default %(default)g)")
     args = parser.parse_args(argv)
+    if not args.timeout > 0 or args.timeout == float("inf"):  # NaN too
+        parser.error(f"--timeout must be a finite number of seconds > 0, got {args.timeout}")
     if args.budget is None:  # argparse checks choices only for given values, not for defaults
         try:
             args.budget = budget()
@@ -218,19 +265,25 @@ def main(argv: list[str] | None = None) -> int:
         chapters += [c for c in toc_chapters(Path(".")) if c not in chapters]
     if not chapters:
         parser.error("name the chapters to execute, or --all")
+    missing = [str(c) for c in chapters if not Path(c).is_file()]
+    if missing:  # before any chapter runs
+        parser.error(f"no chapter at {', '.join(missing)}")
     if args.jobs == 1 and args.jupyter_cache is None:
         total = 0.0
         for chapter in chapters:
-            seconds = execute(chapter, args.out, env=chapter_env(chapter, args.budget))
+            try:
+                seconds = execute(chapter, args.out, env=chapter_env(chapter, args.budget), timeout=args.timeout)
+            except ChapterTimeout as err:
+                print(err, file=sys.stderr, flush=True)
+                return 1
             total += seconds
             print(f"{chapter}: {seconds:.1f} s (APR_BUDGET={args.budget})", flush=True)
         print(f"total: {total:.1f} s")
         return 0
-    parts = toc_parts(Path("."))
-    last = {c for c in chapters if parts.get(c.with_suffix("").as_posix()) in RUN_LAST_PARTS}
+    last = run_last(chapters)
     start = time.perf_counter()
     try:
-        seconds = run_parallel(chapters, args.out, args.budget, args.jobs, args.jupyter_cache, last)
+        seconds = run_parallel(chapters, args.out, args.budget, args.jobs, args.jupyter_cache, last, args.timeout)
     except RuntimeError as err:
         print(err, file=sys.stderr)
         return 1
@@ -238,6 +291,24 @@ def main(argv: list[str] | None = None) -> int:
     print(f"total: {sum(seconds.values()):.1f} s of execution in {wall:.1f} s ({args.jobs} at a time)")
     write_summary(args.out / EXECUTION_SUMMARY, seconds, wall, args.jobs, args.budget, last)
     return 0
+
+
+def run_last(chapters: list[Path]) -> set[Path]:
+    """The chapters of a part in :data:`RUN_LAST_PARTS`, each looked up in the ``_toc.yml`` of its own
+    book (the nearest folder above it that has one), so that this works from any folder; a
+    chapter of no book runs with the others."""
+    tocs: dict[Path, dict] = {}
+    last = set()
+    for chapter in chapters:
+        root = _book_root(chapter)
+        if not (root / "_toc.yml").exists():
+            continue
+        if root not in tocs:
+            tocs[root] = toc_parts(root)
+        key = Path(chapter).resolve().relative_to(root).with_suffix("").as_posix()
+        if tocs[root].get(key) in RUN_LAST_PARTS:
+            last.add(chapter)
+    return last
 
 
 #: written by ``--jobs``/``--jupyter-cache`` runs next to the executed notebooks; the build report reads it

@@ -24,9 +24,20 @@ import torch
 from ..config import budget, results_dir
 from ..io import atomic_write_text
 
-__all__ = ["save_result", "load_result", "list_results", "result_path", "record_run"]
+__all__ = ["save_result", "load_result", "read_record", "list_results", "result_path", "record_run", "check_run_name"]
 
-_NAME = re.compile(r"^[A-Za-z0-9_.\-]+$")
+#: a run name: a plain file name of letters, digits, ``_``, ``-`` and ``.``, not starting with ``.`` (so
+#: never ``.`` or ``..``, nor a hidden file or the name of a temporary)
+_NAME = re.compile(r"^[A-Za-z0-9_\-][A-Za-z0-9_.\-]*$")
+
+
+def check_run_name(name: str, what: str = "run name") -> str:
+    """``name`` if it is a plain file name: letters, digits, ``_``, ``-`` and ``.``, not starting with
+    ``.``; ``ValueError`` naming ``what`` (e.g. ``"--run"``) otherwise."""
+    if not isinstance(name, str) or not _NAME.match(name):
+        raise ValueError(f"{what} {name!r} is not a plain file name: it may only use letters, digits, '_', '-' "
+                         "and '.', and may not start with '.' (so not '.' or '..', and no '/')")
+    return name
 
 
 def _jsonable(value: Any) -> Any:
@@ -45,9 +56,9 @@ def _jsonable(value: Any) -> Any:
 
 
 def result_path(name: str) -> Path:
-    if not _NAME.match(name):
-        raise ValueError(f"run name {name!r} may only use letters, digits, '_', '-', '.'")
-    return results_dir() / f"{name}.json"
+    """``<results_dir>/<name>.json``; a name that is not a plain file name raises ``ValueError``
+    (:func:`check_run_name`)."""
+    return results_dir() / f"{check_run_name(name)}.json"
 
 
 def save_result(name: str, metrics: dict, config: dict | None = None) -> Path:
@@ -61,14 +72,33 @@ def save_result(name: str, metrics: dict, config: dict | None = None) -> Path:
 
 
 def load_result(name: str) -> dict:
-    """Load a saved run; a missing run raises ``FileNotFoundError`` naming the chapter to build."""
+    """Load a saved run; a missing run raises ``FileNotFoundError`` naming the chapter to build, and
+    a file that is not a results record (not JSON, or not a JSON object) ``ValueError`` naming the file."""
     path = result_path(name)
     if not path.exists():
         raise FileNotFoundError(
             f"no result {name!r} at {path}; execute the chapter that trains it first "
             f"(results are written under $APR_RESULTS_DIR={results_dir()})"
         )
-    return json.loads(path.read_text())
+    return read_record(path)
+
+
+def read_record(path: Path) -> dict:
+    """The JSON object in the results file ``path``; ``ValueError`` naming the file (and the line and
+    column of a JSON error) when it is not one: delete it, or execute the chapter that writes it again."""
+    path = Path(path)
+    try:
+        record = json.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as err:
+        raise ValueError(f"results file {path} is not UTF-8 text ({err.reason} at byte {err.start}); delete it "
+                         "and execute the chapter that writes it again") from None
+    except json.JSONDecodeError as err:
+        raise ValueError(f"results file {path} is not valid JSON ({err.msg} at line {err.lineno}, column "
+                         f"{err.colno}); delete it and execute the chapter that writes it again") from None
+    if not isinstance(record, dict):
+        raise ValueError(f"results file {path} holds a JSON {type(record).__name__}, not a record (an object); "
+                         "delete it and execute the chapter that writes it again")
+    return record
 
 
 def list_results(prefix: str = "") -> list[str]:

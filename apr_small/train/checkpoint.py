@@ -18,10 +18,12 @@ naming what differs.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import io
 import json
 import random
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -30,7 +32,7 @@ import torch
 import torch.nn as nn
 
 from ..io import atomic_write
-from ..runspec import describe, spec_diff, spec_digest
+from ..runspec import describe, describe_model, spec_diff, spec_digest
 
 __all__ = ["CHECKPOINT_NAME", "FORMAT", "CheckpointError", "save_checkpoint", "load_checkpoint", "rng_state",
            "set_rng_state", "run_spec", "spec_fingerprint", "check_same_run", "probe_writable"]
@@ -56,11 +58,21 @@ def save_checkpoint(path: str | Path, state: dict) -> Path:
     File format (ours): one header line ``APR-SMALL-CHECKPOINT 2 sha256=<hex> bytes=<n>``
     followed by the ``n`` bytes of ``torch.save(state)``; :func:`load_checkpoint` checks
     both, since torch's zip reader does not check CRCs and would load flipped bytes.
+
+    The free space is checked first (``shutil.disk_usage``): the new file is written beside
+    the old one, which stays until the new one is complete, so a save needs the new file's
+    size free even when it replaces a checkpoint of the same size. Too little raises
+    ``OSError(ENOSPC)`` naming the file, the bytes needed and the bytes free, before anything
+    is written; a disk that fills up during the write raises the same errno, and the old
+    checkpoint is left as it was.
     """
     buf = io.BytesIO()
     torch.save(state, buf)
     body = buf.getbuffer()
     header = f"{_MAGIC} {FORMAT} sha256={hashlib.sha256(body).hexdigest()} bytes={len(body)}\n".encode()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _check_space(path, len(header) + len(body))
 
     def write(f):
         f.write(header)
@@ -113,11 +125,32 @@ def load_checkpoint(path: str | Path, map_location="cpu") -> dict:
                           "to start the run afresh.")
 
 
-def probe_writable(folder: Path) -> None:
-    """Create ``folder`` and a temporary file in it; the ``OSError`` of a read-only place propagates."""
+def _mb(n: int) -> str:
+    return f"{n / 1e6:,.1f} MB"
+
+
+def _check_space(path: Path, nbytes: int) -> None:
+    """Raise ``OSError(ENOSPC)`` unless ``nbytes`` fit in the free space of ``path``'s folder."""
+    free = shutil.disk_usage(path.parent).free
+    if free >= nbytes:
+        return
+    old = path.stat().st_size if path.exists() else 0
+    kept = f"; the checkpoint already there ({_mb(old)}) is kept until a new one is complete" if old else ""
+    raise OSError(errno.ENOSPC, f"No space left on device: the checkpoint needs {_mb(nbytes)} free in {path.parent}, "
+                  f"{_mb(free)} is free{kept}; free {_mb(nbytes - free)} or more", str(path))
+
+
+def probe_writable(folder: Path, need_bytes: int = 0) -> None:
+    """Create ``folder`` and a temporary file in it; the ``OSError`` of a read-only place propagates.
+
+    With ``need_bytes``, also raise ``OSError(ENOSPC)`` naming the folder when less than that
+    is free there (what a checkpoint will need, checked before training instead of after
+    the first epoch)."""
     folder.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryFile(dir=folder):
         pass
+    if need_bytes:
+        _check_space(Path(folder) / CHECKPOINT_NAME, need_bytes)
 
 
 # ----------------------------------------------------------------------------- random state
@@ -146,12 +179,18 @@ def set_rng_state(state: dict) -> None:
 # ----------------------------------------------------------------------------- whose run
 
 
-def run_spec(model: nn.Module, **parts) -> dict:
+def run_spec(model: nn.Module, origin: dict | None = None, **parts) -> dict:
     """The description of a run that decides whether a checkpoint may be resumed (:mod:`apr_small.runspec`):
-    the model's type, repr and parameter shapes, and :func:`~apr_small.runspec.describe` of each of ``parts``."""
-    shapes = [[k, list(v.shape)] for k, v in model.state_dict().items()]
-    spec = {"model": {"type": type(model).__name__, "repr": repr(model), "shapes": shapes}}
+    :func:`~apr_small.runspec.describe_model` of the model (type, repr, shapes, frozen parameters and
+    the plain attributes of every submodule, e.g. a head's dropout rate),
+    :func:`~apr_small.runspec.describe` of each of ``parts``, and ``origin`` where given: what the
+    caller knows of how the model was made that the model does not show (the run key's
+    description of the build callable and the digest of the initial weights,
+    ``origin`` of :class:`apr_small.course.experiments.RunPlan`)."""
+    spec = {"model": describe_model(model)}
     spec.update({k: describe(v) for k, v in parts.items()})
+    if origin is not None:
+        spec["origin"] = origin
     return spec
 
 

@@ -318,7 +318,8 @@ def setup(model: nn.Module, train_set: Dataset, *, val_set: Dataset | None, loss
           epochs: int | None, max_steps: int | None, lr: float, backbone_lr: float | None, weight_decay: float,
           batch_size: int, loss_lr: float | None, seed: int, schedule: str | None, checkpoint_dir,
           resume: bool, augment: Callable | None, device, distributed: bool | None, input_fn: Callable | None,
-          val_every: int, val_batch_size: int, grad_clip: float | None, channels_last: bool) -> Run:
+          val_every: int, val_batch_size: int, grad_clip: float | None, channels_last: bool,
+          origin: dict | None = None, ddp_timeout: float = ddp.DDP_TIMEOUT_S) -> Run:
     """Check :func:`fit`'s arguments and build its :class:`Run`; resume the run's checkpoint if there is one.
 
     In order: the run's length; the DDP group; the model (and the loss module) on ``device``;
@@ -336,7 +337,7 @@ def setup(model: nn.Module, train_set: Dataset, *, val_set: Dataset | None, loss
     device = torch.device(device)
     loss_fn = HomoscedasticLoss() if loss is None else loss
     input_fn = input_fn or _default_input
-    group = ddp.start(device, distributed)
+    group = ddp.start(device, distributed, ddp_timeout)
 
     model.to(device)
     if channels_last:
@@ -359,7 +360,7 @@ def setup(model: nn.Module, train_set: Dataset, *, val_set: Dataset | None, loss
         config["max_steps"] = max_steps
     spec_json, fingerprint = spec_fingerprint(run_spec(
         model, train=train_set, val=val_set, loss=loss_fn, augment=augment,
-        input_fn=None if input_fn is _default_input else input_fn, **config))
+        input_fn=None if input_fn is _default_input else input_fn, origin=origin, **config))
     ckpt = Path(checkpoint_dir) / CHECKPOINT_NAME if checkpoint_dir is not None else None
     history, start = History(), 0
     if ckpt is not None and resume and ckpt.exists():
@@ -535,6 +536,8 @@ def fit(
     callback: Callable[[int, History], None] | None = None,
     channels_last: bool = True,
     max_steps: int | None = None,
+    origin: dict | None = None,
+    ddp_timeout: float = ddp.DDP_TIMEOUT_S,
 ) -> History:
     """Train ``model`` on ``train_set``; return the :class:`History`. The model is trained in place.
 
@@ -562,12 +565,17 @@ def fit(
     checkpoint_dir: where ``last.pt`` is written after every epoch (only by rank 0); it is
     checked to be writable before training starts. With ``resume=True`` an existing
     checkpoint of the *same* run (the description of :mod:`apr_small.runspec`: datasets,
-    loss and its settings, ``augment``, ``input_fn``, the model's type, repr and shapes, and
+    loss and its settings, ``augment``, ``input_fn``, the model
+    (:func:`~apr_small.runspec.describe_model`: type, repr, shapes, submodules' settings), ``origin``, and
     the arguments ``epochs, max_steps, lr, backbone_lr, loss_lr, weight_decay, batch_size, seed,
     schedule, grad_clip, val_every, channels_last`` and the world size) is continued; a
     different, corrupt or unreadable one raises :class:`~apr_small.train.CheckpointError` (a
     ``ValueError``) naming the file.
-    ``device``, ``progress``, ``val_batch_size`` and ``callback`` are not part of the run.
+    origin: how the model was made, where the caller knows more than the model shows
+    (``origin`` of :class:`apr_small.course.experiments.RunPlan`: the build callable's description and
+    the digest of the initial weights); part of the run's description when given, so a
+    checkpoint of a model made otherwise is not resumed.
+    ``device``, ``progress``, ``val_batch_size``, ``callback`` and ``ddp_timeout`` are not part of the run.
     callback: ``callback(epoch, history)`` after each epoch (after the checkpoint).
     Divergence: a non-finite loss or prediction at a step, non-finite weights at the end
     of an epoch, or non-finite or zero-norm quaternion validation predictions raise
@@ -576,7 +584,10 @@ def fit(
     epoch. Nothing is written for that epoch, so the last good checkpoint is kept.
     distributed: ``None`` = use DDP when ``WORLD_SIZE > 1`` (:func:`apr_small.config.dist_env`);
     the process group is created (gloo on CPU, nccl on CUDA) when it does not exist and
-    destroyed again at the end (:mod:`apr_small.train.distributed`).
+    destroyed again at the end (:mod:`apr_small.train.distributed`). ddp_timeout: seconds a
+    process waits for the others in a collective (default
+    :data:`~apr_small.train.distributed.DDP_TIMEOUT_S`) before it raises
+    :class:`~apr_small.train.distributed.PeerTimeout`, naming the ranks that stopped answering.
     channels_last: keep the model's convolution weights and 4-d image batches in the
     channels-last memory layout (measured about 1.3x faster training of the tiny models on
     this course's 2-core CPU; the numbers computed are those of the same convolutions).
@@ -585,7 +596,7 @@ def fit(
                 backbone_lr=backbone_lr, weight_decay=weight_decay, batch_size=batch_size, loss_lr=loss_lr, seed=seed,
                 schedule=schedule, checkpoint_dir=checkpoint_dir, resume=resume, augment=augment, device=device,
                 distributed=distributed, input_fn=input_fn, val_every=val_every, val_batch_size=val_batch_size,
-                grad_clip=grad_clip, channels_last=channels_last)
+                grad_clip=grad_clip, channels_last=channels_last, origin=origin, ddp_timeout=ddp_timeout)
     from tqdm.auto import tqdm
 
     bar = tqdm(total=run.epochs, initial=run.epoch, desc="fit", disable=(not progress) or run.group.rank != 0,
@@ -612,6 +623,12 @@ def fit(
             if callback is not None:
                 callback(run.epoch, run.history)
         ddp.broadcast_buffers(run.model, run.group)
+    except (RuntimeError, TimeoutError) as err:
+        stopped = ddp.timed_out(err, run.group, f"epoch {run.epoch + 1}")
+        if stopped is None:
+            raise
+        run.group = ddp.Group()  # a group broken by a timeout can hang when destroyed: leave it to the exit
+        raise stopped from err
     finally:
         bar.close()
         ddp.stop(run.group)
