@@ -19,6 +19,11 @@ its label in the book, its number, and the function the student writes (name and
 signature). :func:`for_exercise` looks them up; the student edition uses that to write a
 stub and the checker call into each exercise's code cell.
 
+In the grading sandbox (``$APR_GRADE_RECORD`` set) a checker call also records every call of
+the student's function, and the grader runs the checker again outside the sandbox on that
+record (:meth:`Checker.run` on a :class:`~apr_small.exercises.record.Replay`): its verdict is
+the grade (:mod:`apr_small.exercises.record`).
+
 The chapter modules (``ch01_rotations``, ...) are imported here so that
 ``from apr_small.exercises import check_quat_mul`` works.
 """
@@ -34,6 +39,8 @@ from typing import Callable
 
 import numpy as np
 import torch
+
+from ..config import grade_record
 
 _SIGNATURE = re.compile(r"^(?P<name>[A-Za-z_]\w*)\((?P<args>.*)\)$")
 
@@ -78,7 +85,25 @@ class Checker:
         return f"{self.name}({self.function_name})"
 
     def __call__(self, fn: Callable, strict: bool = False, verbose: bool = True) -> bool:
-        """Run the checks on ``fn``; print ✓ or why not (unless ``verbose=False``)."""
+        """Run the checks on ``fn``; print ✓ or why not (unless ``verbose=False``).
+
+        In the grading sandbox (:func:`apr_small.config.grade_record` set) every call of ``fn``
+        is also recorded, for the grader to judge outside (:mod:`apr_small.exercises.record`).
+        """
+        path = grade_record()
+        if path is None:
+            return self.run(fn, strict, verbose)
+        from .record import Recorder
+
+        recorder = Recorder(fn, self.name, path)
+        try:
+            return self.run(recorder if callable(fn) else fn, strict, verbose)
+        finally:
+            recorder.finish()
+
+    def run(self, fn: Callable, strict: bool = False, verbose: bool = True) -> bool:
+        """The checks on ``fn`` (never recorded): ✓ and ``True``, or the message and ``False``
+        (``strict``: ``AssertionError`` with the message)."""
 
         def fail(msg: str, cause: BaseException | None = None) -> bool:
             if strict:

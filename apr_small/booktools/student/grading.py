@@ -21,9 +21,22 @@ No test is hidden: the checkers ship in ``apr_small``, so hiding their call woul
 nothing a student cannot read. nbgrader's ``### BEGIN HIDDEN TESTS`` markers are there for
 instructors who add tests of their own (see ``book/instructors.md``).
 
-Autograding executes student code: :func:`autograde` runs each submission with
-``APR_BUDGET=smoke``, a time limit per cell and one per notebook, in its own process group.
-Run it as a user with nothing to lose, in a container or VM without network.
+Autograding executes student code, so :func:`autograde` never lets it near the course:
+
+1. each submission's notebooks (only the assignment's ``*.ipynb``, size-capped), their locked
+   cells restored from ``source/``, run in a sandbox (:mod:`~apr_small.booktools.student.sandbox`:
+   bubblewrap, an unprivileged user, its own folder only, no network, memory / CPU /
+   process / file-size limits, ``APR_BUDGET=smoke``, a time limit per cell and one per
+   submission, every process killed at the end);
+2. there a checker cell does not judge: it records what the student's function returned on
+   the checker's inputs (:mod:`apr_small.exercises.record`), and this process runs the same
+   checker on that record: its verdict is the grade, whatever the student's kernel patched;
+3. a graded copy of each notebook (each checker cell's outputs: the trusted verdict; a first
+   "Grading report" cell: every verdict and what happened in the sandbox) goes to
+   ``COURSE/sandboxed/``, and ``nbgrader autograde`` grades those copies without executing
+   anything: only this process writes the gradebook.
+
+A submission stopped at a time limit is reported as "not graded: time limit", not as zeros.
 """
 
 from __future__ import annotations
@@ -31,14 +44,24 @@ from __future__ import annotations
 import argparse
 import ast
 import os
+import re
+import shutil
 import signal
 import subprocess
 import sys
+import warnings
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from ...config import child_env
+from ...config import BUDGETS, child_env
+from . import sandboxed_run
 from .chapter import Chapter, PLACEHOLDER, _GATED_END, _GATED_START, _PLAIN_SOLUTION, directive_options
 from .plain import References, plain_markdown
+from .sandbox import MAX_NOTEBOOK_BYTES, Limits, SandboxRun, SandboxUnavailable, check_sandbox, run_submission
+
+if TYPE_CHECKING:
+    from ...exercises.record import Verdict
 
 COURSE_ID = "apr_small"
 POINTS_PER_CHECK = 1
@@ -50,8 +73,8 @@ CONFIG = '''# nbgrader configuration of the apr_small course (written by `python
 c = get_config()  # noqa: F821
 
 c.CourseDirectory.course_id = "{course_id}"
-# autograding executes student code: every cell gets at most this many seconds
-# (python -m apr_small.booktools.student.grading also limits each notebook and sets APR_BUDGET=smoke)
+# python -m apr_small.booktools.student.grading runs student code in a sandbox and has nbgrader
+# autograde execute nothing; this limit holds only if you run `nbgrader autograde` yourself (unisolated)
 c.Execute.timeout = {cell_timeout}
 # `nbgrader zip_collect`: submissions downloaded from an LMS as STUDENT__NOTEBOOK.ipynb
 c.ZipCollectApp.collector_plugin = "nbgrader.plugins.FileNameCollectorPlugin"
@@ -228,22 +251,334 @@ def generate_assignments(course: Path, assignments: list[str] | None = None) -> 
             raise RuntimeError(f"nbgrader generate_assignment {name} failed in {course}")
 
 
-def autograde(course: Path, assignment: str, students: list[str] | None = None,
-              timeout: float = NOTEBOOK_TIMEOUT, budget: str = "smoke") -> dict[str, int]:
-    """``nbgrader autograde`` every submission of ``assignment`` (``course/submitted/*/assignment``).
+SANDBOXED = "sandboxed"  # COURSE/sandboxed/STUDENT/ASSIGNMENT: the graded copies that nbgrader autograde reads
+CHECK_CELL = re.compile(r"^(check_\w+)\((\w+), strict=True\);?$")
 
-    Each student runs in its own process with ``APR_BUDGET=budget`` and at most ``timeout``
-    seconds; returns ``student -> exit status`` (-9: killed at the time limit).
+
+@dataclass
+class Outcome:
+    """How one student's submission was graded.
+
+    ``status``: ``"graded"``, or ``"not graded: time limit"`` (and other ``"not graded: ..."``
+    reasons) where the run was cut short, so that its zeros are not read as wrong answers;
+    ``checks``: each check's title and trusted verdict; ``events``: what the sandbox reported
+    (time limit, memory limit, the kernel died, processes killed); ``returncode``: nbgrader's.
     """
-    course = Path(course)
+
+    status: str
+    checks: list[tuple[str, Verdict]] = field(default_factory=list)
+    events: list[str] = field(default_factory=list)
+    returncode: int = 0
+
+
+def _grade_id(cell) -> str | None:
+    return cell.get("metadata", {}).get("nbgrader", {}).get("grade_id")
+
+
+def _is_test(cell) -> bool:
+    """A cell that autograding restores from the source: locked, or an autograded test."""
+    meta = cell.get("metadata", {}).get("nbgrader", {})
+    return bool(meta.get("locked") or (meta.get("grade") and not meta.get("solution")))
+
+
+def restore_locked(submitted, source):
+    """The submission with every locked and test cell as in ``source`` (nbgrader's OverwriteCells,
+    done before execution): source, type and metadata. A test cell the student deleted is put
+    back after the cell that precedes it in the source; a grade id that is repeated, or that the
+    source does not have, loses its metadata."""
+    import copy
+
+    import nbformat
+
+    src = {gid: c for c in source.cells if (gid := _grade_id(c)) and _is_test(c)}
+    known = {_grade_id(c) for c in source.cells} - {None}
+
+    def fresh(cell):
+        maker = nbformat.v4.new_code_cell if cell.cell_type == "code" else nbformat.v4.new_markdown_cell
+        return maker(cell.source, metadata=copy.deepcopy(dict(cell.metadata)))
+
+    cells, seen = [], set()
+    for cell in submitted.cells:
+        gid = _grade_id(cell)
+        if gid is not None and (gid in seen or gid not in known):
+            cell = copy.deepcopy(cell)
+            cell.metadata.pop("nbgrader", None)
+            gid = None
+        if gid is not None:
+            seen.add(gid)
+        cells.append(fresh(src[gid]) if gid in src else cell)
+    order = [_grade_id(c) for c in source.cells]
+    for i, gid in enumerate(order):
+        if gid in src and gid not in seen:
+            before = next((k for k in reversed(order[:i]) if k in seen), None)
+            at = 0 if before is None else next(j for j, c in enumerate(cells) if _grade_id(c) == before) + 1
+            cells.insert(at, fresh(src[gid]))
+            seen.add(gid)
+    out = nbformat.from_dict(copy.deepcopy(dict(submitted)))
+    out.cells = cells
+    return out
+
+
+def _cell_name(stem: str, index: int, cell) -> str:
+    gid = _grade_id(cell)
+    return f"{stem}, cell {index + 1}" + (f" ({gid})" if gid else "")
+
+
+def judge_notebook(stem: str, nb, run: SandboxRun) -> dict[int, Verdict]:
+    """The trusted verdict of every checker cell of ``nb`` (cell index -> verdict), from ``run``'s record."""
+    from ... import exercises
+    from ...exercises import record
+    from ...exercises.record import Verdict
+
+    sections = None
+    if run.record is not None:
+        sections = record.parse(run.record)
+    died = sections is not None and any(e.get("event") in ("kernel died", "kernel failed")
+                                        for s in sections.values() for e in s.events)
+    verdicts = {}
+    for index, cell in enumerate(nb.cells):
+        m = CHECK_CELL.match(cell.source.strip()) if cell.cell_type == "code" and _is_test(cell) else None
+        checker = exercises.REGISTRY.get(m[1]) if m else None
+        if checker is None:
+            continue
+        if sections is None:
+            verdicts[index] = Verdict(False, f"✗ {checker.title}: not graded: {run.problems[0]}")
+            continue
+        section = sections.get(sandboxed_run.cell_key(stem, index, cell))
+        invocation = section.last(checker.name) if section else None
+        timeouts = [e for e in section.events if e.get("event") == "timeout"] if section else []
+        if invocation is None and section is None and run.timed_out:
+            verdict = Verdict(False, f"✗ {checker.title}: not graded: time limit (the notebook was stopped before "
+                                     "this check ran)")
+        elif invocation is None and section is None and died:
+            verdict = Verdict(False, f"✗ {checker.title}: not graded: the kernel died before this check ran")
+        elif (timeouts or (run.timed_out and section is not None)) and not (invocation and invocation.finished):
+            limit = f" of {timeouts[0].get('seconds')} s" if timeouts else ""
+            verdict = Verdict(False, f"✗ {checker.title}: not graded: time limit (its cell ran past its time "
+                                     f"limit{limit}: does your function always return?)")
+        else:
+            verdict = record.judge(checker, invocation)
+        verdicts[index] = verdict
+    return verdicts
+
+
+def _escape(text: str) -> str:
+    """``text`` shown as itself in Markdown (no emphasis, links or HTML)."""
+    text = text.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
+    return re.sub(r"([\\`*_{}\[\]()#+!|~-])", r"\\\1", text)
+
+
+def _events(stem: str, nb, run: SandboxRun, limits: Limits, timeout: float) -> tuple[list[str], str]:
+    """The sandbox's events, as lines for the report, and the submission's status."""
+    from ...exercises import record
+
+    names = {sandboxed_run.cell_key(stem, i, c): _cell_name(stem, i, c) for i, c in enumerate(nb.cells)}
+    sections = record.parse(run.record) if run.record is not None else {}
+    lines, status = list(run.problems), "graded"
+    if run.record is None:
+        status = "not graded: the grading record was too large"
+    last_cell = next((k for k in reversed(list(sections)) if k), None)
+    if run.timed_out:
+        running = f" ({names.get(last_cell, last_cell)} was running)" if last_cell else ""
+        lines.append(f"time limit: the notebook ran past {timeout:g} s and was stopped, with every process it "
+                     f"started{running}")
+        status = "not graded: time limit"
+    for key, section in sections.items():
+        where = names.get(key, key)
+        for e in section.events:
+            kind = e.get("event")
+            if kind == "timeout":
+                lines.append(f"time limit: {where} ran past {e.get('seconds')} s and was interrupted")
+                status = "not graded: time limit"
+            elif kind == "kernel died":
+                lines.append(f"the kernel died in {where} (the memory, CPU-time or file-size limit?); the cells "
+                             "after it did not run")
+                if status == "graded":
+                    status = "not graded: the kernel died"
+            elif kind == "kernel failed":
+                lines.append(f"the notebook could not run: {str(e.get('message', ''))[:300]}")
+                if status == "graded":
+                    status = "not graded: the kernel did not run"
+            elif kind == "left running":
+                listed = e.get("processes") if isinstance(e.get("processes"), list) else []
+                shown = [" ".join(str(p).split())[:120] for p in listed[:5]]
+                count = e.get("count") if isinstance(e.get("count"), int) else len(shown)
+                lines.append(f"{count} process{'es' if count != 1 else ''} still running when the notebook ended "
+                             f"{'were' if count != 1 else 'was'} killed: " + "; ".join(shown))
+    executed = run.executed.get(stem)
+    for i, cell in enumerate(executed.cells if executed is not None else []):
+        for out in cell.get("outputs", []) if cell.get("cell_type") == "code" else []:
+            text = f"{out.get('ename', '')} {out.get('evalue', '')}" if out.get("output_type") == "error" else ""
+            if "MemoryError" in text or "can't allocate memory" in text or "Cannot allocate memory" in text:
+                lines.append(f"memory limit: {_cell_name(stem, i, cell)} ran out of memory (the limit is "
+                             f"{limits.memory_bytes / 2**30:g} GiB per process)")
+                break
+    if not run.sandboxed:
+        lines.insert(0, "graded WITHOUT a sandbox (--no-sandbox): your code ran with the grader's permissions")
+    return lines, status
+
+
+def report_cell(run: SandboxRun, checks: list[tuple[str, Verdict]], events: list[str], limits: Limits,
+                timeout: float) -> str:
+    """The "Grading report" Markdown cell that opens a graded notebook."""
+    where = ("in a sandbox: your notebook saw its own folder only (no course files, no network), with "
+             f"{limits.describe()}, for {timeout:g} s; each check was judged outside it, from what your "
+             "functions returned") if run.sandboxed else "without a sandbox"
+    lines = ["## Grading report", "", f"Graded {where}.", ""]
+    for title, verdict in checks:
+        lines.append(f"- {_escape(verdict.message)}")
+    if events:
+        lines += ["", "What happened while it ran:", ""] + [f"- {_escape(e)}" for e in events]
+    return "\n".join(lines)
+
+
+def _verdict_output(verdict: "Verdict"):
+    import nbformat
+
+    if verdict.passed:
+        return nbformat.v4.new_output("stream", name="stdout", text=verdict.message + "\n")
+    return nbformat.v4.new_output("error", ename="AssertionError", evalue=verdict.message, traceback=[verdict.message])
+
+
+def graded_copy(nb, executed, verdicts: dict[int, Verdict], report: str):
+    """``nb`` as nbgrader will grade it: each checker cell's outputs are its trusted verdict, the
+    other code cells keep what the sandbox printed (where it came back for the same source), and
+    the report comes first."""
+    import copy
+
+    import nbformat
+
+    out = nbformat.from_dict(copy.deepcopy(dict(nb)))
+    ran = executed.cells if executed is not None and len(executed.cells) == len(nb.cells) else None
+    for i, cell in enumerate(out.cells):
+        if cell.cell_type != "code":
+            continue
+        cell.outputs, cell.execution_count = [], None
+        if i in verdicts:
+            cell.outputs = [_verdict_output(verdicts[i])]
+        elif ran is not None and ran[i].get("cell_type") == "code" and ran[i].get("source") == cell.source:
+            outputs = ran[i].get("outputs", [])
+            try:
+                nbformat.validate(nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(outputs=outputs)]))
+            except Exception:
+                outputs = []
+            cell.outputs = outputs
+            count = ran[i].get("execution_count")
+            cell.execution_count = count if isinstance(count, int) and not isinstance(count, bool) else None
+    out.cells.insert(0, nbformat.v4.new_markdown_cell(report))
+    return out
+
+
+def _nbgrader_preprocessors() -> list[str]:
+    """``--Autograde.*_preprocessors`` options: nbgrader's own lists without Execute and ClearOutput,
+    so that autograde restores locked cells and grades the outputs written here, executing nothing."""
+    from nbgrader.converters.autograde import Autograde
+    from nbgrader.preprocessors import ClearOutput, Execute
+
+    args = []
+    for trait in ("sanitize_preprocessors", "autograde_preprocessors"):
+        for cls in Autograde.class_traits()[trait].default():
+            if cls not in (Execute, ClearOutput):
+                args.append(f"--Autograde.{trait}={cls.__module__}.{cls.__name__}")
+    return args
+
+
+def _read_notebook(path: Path):
+    import nbformat
+
+    with open(path, "rb") as f:
+        data = f.read(MAX_NOTEBOOK_BYTES + 1)
+    if len(data) > MAX_NOTEBOOK_BYTES:
+        raise ValueError(f"larger than {MAX_NOTEBOOK_BYTES >> 20} MB")
+    return nbformat.reads(data.decode("utf-8"), as_version=4)
+
+
+def autograde(course: Path, assignment: str, students: list[str] | None = None,
+              timeout: float = NOTEBOOK_TIMEOUT, budget: str = "smoke", *, cell_timeout: int = CELL_TIMEOUT,
+              sandbox: bool = True, limits: Limits | None = None, bwrap: str = "bwrap") -> dict[str, Outcome]:
+    """Autograde every submission of ``assignment`` (``course/submitted/*/assignment``).
+
+    For each student: the submitted notebooks, their locked cells restored from ``source/``,
+    run in a sandbox (:func:`~apr_small.booktools.student.sandbox.run_submission`: at most
+    ``timeout`` s for all of it, ``cell_timeout`` s per cell, ``APR_BUDGET=budget``); each
+    checker cell judged outside it from the record (:func:`judge_notebook`); a graded copy
+    (:func:`graded_copy`) in ``course/sandboxed/``. Then one ``nbgrader autograde`` without
+    execution grades the copies and writes the gradebook. ``sandbox=False`` runs student code
+    without isolation (and warns); without a working ``bwrap`` it raises
+    :class:`SandboxUnavailable`. Returns ``student -> Outcome``.
+    """
+    import nbformat
+
+    if budget not in BUDGETS:
+        raise ValueError(f"budget {budget!r} is not one of {', '.join(BUDGETS)}")
+    course = Path(course).resolve()
+    limits = limits or Limits()
+    if sandbox:
+        check_sandbox(bwrap, forbidden=[course])
+    else:
+        warnings.warn("grading WITHOUT a sandbox (--no-sandbox): student code runs with your permissions; it can "
+                      "read the solutions in source/, edit the gradebook, use the network and leave processes "
+                      "running", UserWarning, stacklevel=2)
+    sources = {p.stem: nbformat.read(p, as_version=4)
+               for p in sorted((course / "source" / assignment).glob("*.ipynb"))}
+    if not sources:
+        raise FileNotFoundError(f"{course / 'source' / assignment} holds no notebook: run "
+                                "python -m apr_small.booktools.student --nbgrader first")
     if students is None:
         students = sorted(p.parent.name for p in (course / "submitted").glob(f"*/{assignment}") if p.is_dir())
-    status = {}
-    for s in students:
-        # student runs record nothing in the book's results: each gets a folder of its own
-        env = child_env(APR_BUDGET=budget, APR_RESULTS_DIR=course.resolve() / "grading_results" / s)
-        status[s] = nbgrader(course, "autograde", assignment, "--student", s, "--force", timeout=timeout, env=env)
-    return status
+    staging = course / SANDBOXED
+    for old in staging.glob(f"*/{assignment}"):
+        shutil.rmtree(old)
+    outcomes: dict[str, Outcome] = {}
+    for student in students:
+        submitted = course / "submitted" / student / assignment
+        notebooks, problems = {}, []
+        for stem, source in sources.items():
+            path = submitted / f"{stem}.ipynb"
+            if not path.is_file() or path.is_symlink():
+                continue
+            try:
+                notebooks[stem] = restore_locked(_read_notebook(path), source)
+            except Exception as err:
+                problems.append(f"{stem}.ipynb could not be read ({str(err)[:200]})")
+        if not notebooks:
+            outcomes[student] = Outcome("not graded: no notebook of the assignment was submitted", events=problems)
+            continue
+        run = run_submission(notebooks, timeout=timeout, cell_timeout=cell_timeout, budget=budget, limits=limits,
+                             sandbox=sandbox, bwrap=bwrap, forbidden=[course])
+        outcome = Outcome("graded", events=list(problems))
+        out_dir = staging / student / assignment
+        out_dir.mkdir(parents=True, exist_ok=True)
+        for stem, nb in notebooks.items():
+            verdicts = judge_notebook(stem, nb, run)
+            events, status = _events(stem, nb, run, limits, timeout)
+            checks = [(_check_title(nb.cells[i]), v) for i, v in sorted(verdicts.items())]
+            outcome.checks += checks
+            outcome.events += events
+            if outcome.status == "graded":
+                outcome.status = status
+            nbformat.write(graded_copy(nb, run.executed.get(stem), verdicts,
+                                       report_cell(run, checks, events, limits, timeout)), out_dir / f"{stem}.ipynb")
+        stamp = submitted / "timestamp.txt"
+        if stamp.is_file() and not stamp.is_symlink():
+            (out_dir / "timestamp.txt").write_bytes(stamp.read_bytes()[:1000])
+        outcomes[student] = outcome
+    graded = [s for s, o in outcomes.items() if (staging / s / assignment).is_dir()]
+    if graded:
+        rc = nbgrader(course, "autograde", assignment, "--force", f"--CourseDirectory.submitted_directory={SANDBOXED}",
+                      *_nbgrader_preprocessors(), timeout=max(600.0, 60.0 * len(graded)))
+        for s in graded:
+            done = (course / "autograded" / s / assignment).is_dir()
+            outcomes[s].returncode = 0 if done else (rc or 1)
+    return outcomes
+
+
+def _check_title(cell) -> str:
+    """The title of the checker a checker cell calls (``Exercise 1.1 (check_quat_mul)``)."""
+    from ... import exercises
+
+    m = CHECK_CELL.match(cell.source.strip())
+    return exercises.REGISTRY[m[1]].title if m and m[1] in exercises.REGISTRY else cell.source[:60]
 
 
 def scores(course: Path, assignment: str) -> dict[str, dict]:
@@ -260,26 +595,57 @@ def scores(course: Path, assignment: str) -> dict[str, dict]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The command line: exit status 0 when every submission was graded, 1 when one was not
+    (time limit, a failed run), 2 for bad input or no working sandbox (one line on stderr)."""
     parser = argparse.ArgumentParser(description="Autograde one assignment of an nbgrader course built by "
                                                  "python -m apr_small.booktools.student --nbgrader")
     parser.add_argument("course", type=Path)
     parser.add_argument("assignment")
     parser.add_argument("--student", action="append", help="only these students (repeatable)")
-    parser.add_argument("--timeout", type=float, default=NOTEBOOK_TIMEOUT, help="seconds per notebook")
-    parser.add_argument("--budget", default="smoke", help="APR_BUDGET while grading (default smoke)")
+    parser.add_argument("--timeout", type=float, default=NOTEBOOK_TIMEOUT, help="seconds per submission")
+    parser.add_argument("--cell-timeout", type=int, default=CELL_TIMEOUT, help="seconds per cell")
+    parser.add_argument("--budget", default="smoke", help=f"APR_BUDGET while grading: {', '.join(BUDGETS)} "
+                                                          "(default smoke)")
+    parser.add_argument("--no-sandbox", action="store_true", help="run student code WITHOUT isolation (where "
+                        "bubblewrap cannot run; it can then read the solutions and edit the gradebook)")
     parser.add_argument("--no-feedback", action="store_true", help="skip nbgrader generate_feedback")
     args = parser.parse_args(argv)
-    status = autograde(args.course, args.assignment, args.student, args.timeout, args.budget)
-    for student, rc in status.items():
-        if rc != 0:
-            print(f"{student}: autograde exited with {rc}" + (" (time limit)" if rc == -9 else ""))
+
+    def refuse(message: str) -> int:
+        print(f"grading: {message}", file=sys.stderr)
+        return 2
+
+    if args.budget not in BUDGETS:
+        return refuse(f"--budget {args.budget!r} is not one of {', '.join(BUDGETS)}")
+    if not args.timeout > 0 or args.cell_timeout < 1:
+        return refuse("--timeout and --cell-timeout must be positive")
+    if not (args.course / "source" / args.assignment).is_dir():
+        return refuse(f"{args.course / 'source' / args.assignment} does not exist: is {args.assignment!r} an "
+                      f"assignment of the course {args.course}?")
+    if args.no_sandbox:
+        print("WARNING: grading WITHOUT a sandbox (--no-sandbox): student code runs with your permissions; it can "
+              "read the solutions, edit the gradebook, use the network and leave processes running", file=sys.stderr)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # said above, once
+            outcomes = autograde(args.course, args.assignment, args.student, args.timeout, args.budget,
+                                 cell_timeout=args.cell_timeout, sandbox=not args.no_sandbox)
+    except SandboxUnavailable as err:
+        return refuse(str(err))
     if not args.no_feedback:
         nbgrader(args.course, "generate_feedback", args.assignment, "--force")
-    for student, s in scores(args.course, args.assignment).items():
-        manual = " (+ answers to grade by hand)" if s["needs_manual_grade"] else ""
-        print(f"{student}: {s['score']:g} / {s['max_score']:g} points; autograded code "
-              f"{s['code_score']:g} / {s['max_code_score']:g}{manual}")
-    return 0 if all(rc == 0 for rc in status.values()) else 1
+    points = scores(args.course, args.assignment)
+    for student, outcome in outcomes.items():
+        s = points.get(student)
+        line = (f"{s['score']:g} / {s['max_score']:g} points; autograded code {s['code_score']:g} / "
+                f"{s['max_code_score']:g}" + (" (+ answers to grade by hand)" if s["needs_manual_grade"] else "")
+                if s else "no grade")
+        if outcome.status != "graded":
+            line = f"{outcome.status} ({'; '.join(outcome.events[:2])}); in the gradebook: {line}"
+        elif outcome.returncode != 0:
+            line = f"nbgrader autograde failed ({outcome.returncode}): {line}"
+        print(f"{student}: {line}")
+    return 0 if all(o.status == "graded" and o.returncode == 0 for o in outcomes.values()) else 1
 
 
 if __name__ == "__main__":
