@@ -136,14 +136,31 @@ def test_jupyterlab_opens_runs_and_pairs_a_chapter(tmp_path):
                                                            "kernel": {"name": "python3"}})
         errors = asyncio.run(run_cells(server, session["kernel"]["id"], cells))
         assert errors == []
-        # saving writes the paired notebook beside the Markdown, which stays the book's source
-        before = (tmp_path / CHAPTER).read_text()
+        # saving writes the paired notebook beside the Markdown, which stays the book's source,
+        # byte for byte: JupyterLab writes the running kernel's spec into the metadata before a
+        # save, and the chapters carry exactly that spec in their headers
+        before = (tmp_path / CHAPTER).read_bytes()
+        spec = server.request("/api/kernelspecs")["kernelspecs"]["python3"]["spec"]
+        content = dict(model["content"])
+        content["metadata"] = dict(content["metadata"], kernelspec={
+            "display_name": spec["display_name"], "language": spec["language"], "name": "python3"})
         server.request(f"/api/contents/{CHAPTER}", "PUT", {"type": "notebook", "format": "json",
-                                                           "content": model["content"]})
+                                                           "content": content})
         paired = tmp_path / "chapters" / "01_rotations.ipynb"
         assert paired.exists()
         assert json.loads(paired.read_text())["cells"][0]["source"]
-        assert (tmp_path / CHAPTER).read_text() == before
+        assert (tmp_path / CHAPTER).read_bytes() == before
     finally:
         server.stop()
     assert server.proc.returncode is not None
+
+
+def test_every_chapter_carries_the_kernelspec_jupyterlab_writes():
+    """So that running and saving a chapter in JupyterLab leaves its header as it was."""
+    import jupytext
+    from jupyter_client.kernelspec import KernelSpecManager
+
+    spec = KernelSpecManager().get_kernel_spec("python3")
+    want = {"display_name": spec.display_name, "language": spec.language, "name": "python3"}
+    for md in sorted((ROOT / "chapters").glob("*.md")):
+        assert jupytext.read(md).metadata["kernelspec"] == want, md.name

@@ -189,6 +189,23 @@ def test_real_chapters_make_plain_student_notebooks(tmp_path):
     text = "\n".join(c.source for c in rotations.cells)
     assert "### <a id=\"ex-01-hamilton\"></a>Exercise 1.1: The Hamilton product" in text
     assert "\\tag{1.3}" in text
+    # an unexecuted chapter shows glued numbers as [name], and every markdown cell that does says
+    # where the values appear; every name it shows is printed as "[name] = ..." by the glue helper
+    canet = nbformat.read(tmp_path / "08_canet.ipynb", as_version=4)
+    code = "\n".join(c.source for c in canet.cells if c.cell_type == "code")
+    assert "from apr_small.booktools.glue import glue" in code and "myst_nb" not in code
+    shown = 0
+    for cell in canet.cells:
+        names = re.findall(r"\[(ch08_\w+)\]", cell.source) if cell.cell_type == "markdown" else []
+        if names:
+            shown += 1
+            assert "Not computed yet:" in cell.source and "`[name] = value`" in cell.source, cell.source[-300:]
+    assert shown > 5
+    # cell ids are the same on every build
+    again = nbformat.read(student.write_student_notebooks(ROOT, tmp_path / "again")[0], as_version=4)
+    first = nbformat.read(paths[0], as_version=4)
+    ids = [c.id for c in first.cells]
+    assert ids == [c.id for c in again.cells] and len(set(ids)) == len(ids)
 
 
 def test_labelled_equations_and_exercises_are_not_inside_solutions():

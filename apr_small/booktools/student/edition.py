@@ -60,10 +60,18 @@ def _header(chapter: Chapter, executed: bool, budget: str | None) -> str:
                f"(`APR_BUDGET={budget}`); running it again recomputes the outputs, not the text."
                if executed else
                "This notebook has not been run yet: a number in the text appears as **[name]**, the "
-               "name of the value a code cell computes (`glue(\"name\", ...)`); run the cells to see it.")
+               "name of the value a code cell computes (`glue(\"name\", ...)`). When you run that cell "
+               "it prints `[name] = value`, so search the outputs for the name to find the number.")
     return (f"*Student edition of chapter {chapter.number}.* Each code exercise has a cell with the "
             "function to write (it raises `NotImplementedError` until you do) and its checker call, "
             "which prints ✓ or what is still wrong. " + numbers + "\n")
+
+
+def placeholder_note(names: list[str]) -> str:
+    """The note under a markdown cell of an unexecuted notebook that shows numbers as ``[name]``."""
+    shown = ", ".join(f"`[{n}]`" for n in dict.fromkeys(names))
+    return (f"*Not computed yet: {shown}. The code cell that computes each prints "
+            f"`[name] = value` when you run it.*")
 
 
 def student_notebook(nb, chapters: dict[str, Chapter], stem: str, citations: dict[str, tuple[str, str]],
@@ -80,9 +88,21 @@ def student_notebook(nb, chapters: dict[str, Chapter], stem: str, citations: dic
             cell.outputs = [o for o in cell.get("outputs", []) if "scrapbook" not in o.get("metadata", {})
                             or not o["metadata"]["scrapbook"].get("mime_prefix")]
         if cell.cell_type == "markdown":
+            refs.unfilled.clear()
             cell.source = plain_markdown(cell.source, refs)
+            if refs.unfilled:
+                cell.source += "\n\n" + placeholder_note(refs.unfilled)
     nb.cells.insert(0, nbformat.v4.new_markdown_cell(_header(chapters[stem], executed, budget)))
+    stable_cell_ids(nb, stem)
     return nb
+
+
+def stable_cell_ids(nb, stem: str) -> None:
+    """Number ``nb``'s cells ``<chapter>-<k>`` (``06-000``, ...): the same ids on every build, where
+    nbformat's new cells would get random ones (and a re-released notebook would differ in every cell)."""
+    prefix = stem.split("_")[0]
+    for k, cell in enumerate(nb.cells):
+        cell["id"] = f"{prefix}-{k:03d}"
 
 
 def execute_notebook(nb, cwd: Path, timeout: int = 900):

@@ -41,13 +41,15 @@ class References:
     ``chapters`` maps a chapter stem to its :class:`~apr_small.booktools.student.chapter.Chapter`;
     ``current`` is the stem being converted (links to it stay in the notebook);
     ``citations`` maps a BibTeX key to ``(authors, year)``; ``glue`` maps a glue name to its
-    text/plain value, or is ``None`` when the notebook was not executed.
+    text/plain value, or is ``None`` when the notebook was not executed; ``unfilled`` collects
+    the names written as placeholders (``[name]``) since it was last cleared.
     """
 
     chapters: dict[str, Chapter]
     current: str
     citations: dict[str, tuple[str, str]] = field(default_factory=dict)
     glue: dict[str, str] | None = None
+    unfilled: list[str] = field(default_factory=list)
 
     def _link(self, text: str, stem: str, label: str) -> str:
         where = "" if stem == self.current else f"{stem}.ipynb"
@@ -86,6 +88,7 @@ class References:
 
         name, _, fmt = spec.rpartition(":") if ":" in spec else (spec, "", "")
         if self.glue is None:
+            self.unfilled.append(name)
             return GLUE_PLACEHOLDER.format(name=name)
         if name not in self.glue:
             raise ValueError(f"{self.current}: glue {name!r} is used in the text but no cell glues it")

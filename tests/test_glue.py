@@ -1,0 +1,52 @@
+"""The chapters' glue: MyST-NB's in the book, a visible [name] = value line in a student's Jupyter."""
+
+import sys
+import types
+
+import pytest
+
+from apr_small.booktools import glue as glue_mod
+
+
+@pytest.fixture
+def no_myst(monkeypatch):
+    monkeypatch.setitem(sys.modules, "myst_nb", None)   # `from myst_nb import glue` raises ImportError
+
+
+@pytest.fixture
+def fake_myst(monkeypatch):
+    calls = []
+    monkeypatch.setitem(sys.modules, "myst_nb", types.SimpleNamespace(glue=lambda *a: calls.append(a)))
+    return calls
+
+
+def test_without_myst_nb_a_hidden_value_is_printed_by_name(no_myst, monkeypatch, capsys):
+    monkeypatch.delenv("APR_CHAPTER", raising=False)
+    glue_mod.glue("ch08_gain", 0.125, display=False)
+    assert capsys.readouterr().out == "[ch08_gain] = 0.125\n"
+
+
+def test_without_myst_nb_a_displayed_value_is_shown_once(no_myst, monkeypatch, capsys):
+    monkeypatch.delenv("APR_CHAPTER", raising=False)
+    glue_mod.glue("ch08_table", "a table")
+    assert capsys.readouterr().out.count("a table") == 1
+
+
+def test_the_book_build_uses_myst_nb_and_prints_nothing(fake_myst, monkeypatch, capsys):
+    monkeypatch.setenv("APR_CHAPTER", "08_canet")
+    glue_mod.glue("ch08_gain", 0.125, display=False)
+    assert fake_myst == [("ch08_gain", 0.125, False)]
+    assert capsys.readouterr().out == ""
+
+
+def test_jupyter_with_myst_nb_glues_and_prints(fake_myst, monkeypatch, capsys):
+    monkeypatch.delenv("APR_CHAPTER", raising=False)
+    glue_mod.glue("ch08_gain", 3, display=False)
+    assert fake_myst == [("ch08_gain", 3, False)]
+    assert capsys.readouterr().out == "[ch08_gain] = 3\n"
+
+
+def test_placeholder_note_names_each_value_once():
+    from apr_small.booktools.student.edition import placeholder_note
+    note = placeholder_note(["a", "b", "a"])
+    assert note.count("`[a]`") == 1 and "`[b]`" in note and "`[name] = value`" in note
