@@ -1,6 +1,16 @@
 """Benchmark of every registered model: parameters, training speed and inference latency.
 
 ``python -m apr_small.course.bench [--image-size 64] [--models posenet ...] [--batch-size 32]``
+``python -m apr_small.course.bench --steps [--families posenet ...]``   the training-step table
+
+The **training-step table** (:func:`step_table`, ``--steps``; what ``make bench`` prints) times
+each model family's real training step at its book configuration: the headline run of
+:data:`~apr_small.course.protocols.PROTOCOLS` on office (its sampler, batch, loss, input,
+augmentation and optimiser, through :func:`apr_small.train.engine.train_epoch` itself), at one
+and at two threads, with the forward + backward FLOPs of a step
+(``torch.utils.flop_counter``) and the achieved GFLOP/s against the machine's measured
+3x3-convolution peak (:func:`apr_small.course.speed.conv_peak_gflops`). It is saved as the
+``bench_steps`` result.
 
 For each model of :func:`apr_small.models.list_models`: parameter counts of the tiny
 and the paper size, training throughput of the tiny model (images/s, forward +
@@ -28,7 +38,7 @@ from ..losses import HomoscedasticLoss
 from ..models import build_model, count_parameters, list_models
 from .results import save_result
 
-__all__ = ["bench_model", "run_bench", "main"]
+__all__ = ["bench_model", "run_bench", "step_row", "step_table", "format_step_table", "main"]
 
 
 def _example(model, batch: int, size: int, in_channels: int = 3) -> torch.Tensor:
@@ -118,6 +128,121 @@ def format_table(rows: list[dict], batch_size: int = 32) -> str:
     return "\n".join(lines)
 
 
+def _setup_plan(plan):
+    """The :class:`~apr_small.train.engine.Run` of ``plan`` as :func:`~apr_small.train.fit` would set it up,
+    without a checkpoint (fit's defaults, then the plan's own arguments)."""
+    import inspect
+
+    from ..train.engine import fit, setup
+
+    defaults = {k: v.default for k, v in inspect.signature(fit).parameters.items()
+                if v.default is not inspect.Parameter.empty}
+    kw = {k: defaults[k] for k in inspect.signature(setup).parameters if k in defaults}
+    kw.update({k: v for k, v in plan.fit_kwargs.items() if k in kw})
+    kw.update(loss=plan.loss, seed=plan.seed, epochs=None, max_steps=1, checkpoint_dir=None, resume=False)
+    return setup(plan.model, plan.train_set, **kw)
+
+
+def _train_steps(run, n: int) -> tuple[float, int]:
+    """Seconds of exactly ``n`` steps of :func:`~apr_small.train.engine.train_epoch` (over as many epochs
+    as they need: a small training set holds few batches), and the steps taken."""
+    from ..train.engine import _epoch_batches, train_epoch
+
+    seconds, done, epoch = 0.0, 0, 0
+    while done < n:
+        per_epoch = len(_epoch_batches(run, epoch)[0])
+        run.max_steps = epoch * per_epoch + (n - done)  # train_epoch cuts the epoch there
+        t0 = time.perf_counter()
+        _, steps = train_epoch(run, epoch)
+        seconds += time.perf_counter() - t0
+        if steps == 0:
+            raise RuntimeError("the training set holds no batch")
+        done, epoch = done + steps, epoch + 1
+    return seconds, done
+
+
+def step_row(family: str, scene: str = "office", thread_counts=(1, 2), steps: int = 20, warmup: int = 3,
+             peak: dict | None = None) -> dict:
+    """One row of the training-step table: ``family``'s headline step on ``scene`` (module docstring).
+
+    ``ms_per_step_<n>t``: the mean of ``steps`` steps after ``warmup`` (the difference of two
+    timed runs of :func:`~apr_small.train.engine.train_epoch`, so the loader's start cancels);
+    ``images_per_step``; ``gflop_per_step`` (forward + backward); ``gflops_<n>t`` achieved and
+    ``peak_fraction_<n>t`` against ``peak[n]`` (GFLOP/s of the 3x3 conv at ``n`` threads).
+    """
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from .experiments import protocol_plan
+    from .speed import threads
+
+    row: dict = {"family": family}
+    try:
+        plan = protocol_plan(family, scene)
+        run = _setup_plan(plan)
+        batch = next(iter(torch.utils.data.DataLoader(plan.train_set, batch_size=run.batch_size)))
+        row["images_per_step"] = int(batch["image"].shape[:-3].numel())
+        row["params"] = sum(p.numel() for p in plan.model.parameters())
+        with threads(1):
+            with FlopCounterMode(display=False) as counter:
+                _train_steps(run, 1)
+        row["gflop_per_step"] = counter.get_total_flops() / 1e9
+        for n in thread_counts:
+            with threads(n):
+                _train_steps(run, warmup)
+                t_short, s_short = _train_steps(run, warmup)
+                t_long, s_long = _train_steps(run, warmup + steps)
+            ms = 1000.0 * (t_long - t_short) / (s_long - s_short)
+            row[f"ms_per_step_{n}t"] = ms
+            row[f"gflops_{n}t"] = row["gflop_per_step"] / (ms / 1000.0)
+            if peak and n in peak:
+                row[f"peak_fraction_{n}t"] = row[f"gflops_{n}t"] / peak[n]
+    except Exception as e:  # report, do not stop the table
+        row["error"] = f"{type(e).__name__}: {e}"
+    return row
+
+
+def step_table(families: list[str] | None = None, scene: str = "office", steps: int = 20,
+               save: bool = True) -> dict:
+    """:func:`step_row` for ``families`` (default: every protocol row), with the speed index and the
+    conv peak measured first; saved as the ``bench_steps`` result. Returns ``{"rows", "speed"}``."""
+    from .protocols import PROTOCOLS
+    from .speed import measure
+
+    names = families or list(PROTOCOLS)
+    unknown = [n for n in names if n not in PROTOCOLS]
+    if unknown:
+        raise ValueError(f"unknown famil{'y' if len(unknown) == 1 else 'ies'} {unknown}; known: {list(PROTOCOLS)}")
+    speed = measure(save=save)
+    peak = {1: speed["conv_peak_gflops_1t"], 2: speed["conv_peak_gflops_2t"]}
+    rows = [step_row(n, scene, steps=steps, peak=peak) for n in names]
+    out = {"rows": rows, "speed": speed}
+    if save:
+        save_result("bench_steps", out, {"scene": scene, "steps": steps, "torch": torch.__version__})
+    return out
+
+
+def format_step_table(table: dict) -> str:
+    """The training-step table as markdown (one row per family), under a line with the speed index."""
+    sp = table["speed"]
+    fmt = lambda v, f: format(v, f) if isinstance(v, (int, float)) else "–"  # noqa: E731
+    lines = [f"speed index {sp['reference_step_ms']:.1f} ms per reference step; 3x3-conv peak "
+             f"{sp['conv_peak_gflops_1t']:.1f} GFLOP/s at 1 thread, {sp['conv_peak_gflops_2t']:.1f} at 2 "
+             f"({sp['measured_at']})", "",
+             "| family | images/step | GFLOP/step | ms/step 1 thread | ms/step 2 threads | GFLOP/s 1 t | "
+             "of peak 1 t | GFLOP/s 2 t | of peak 2 t |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in table["rows"]:
+        if "error" in r:
+            lines.append(f"| {r['family']} | {r['error']} |")
+            continue
+        pct = lambda v: f"{100 * v:.0f} %" if isinstance(v, float) else "–"  # noqa: E731
+        lines.append(f"| {r['family']} | {r['images_per_step']} | {fmt(r['gflop_per_step'], '.2f')} | "
+                     f"{fmt(r.get('ms_per_step_1t'), '.1f')} | {fmt(r.get('ms_per_step_2t'), '.1f')} | "
+                     f"{fmt(r.get('gflops_1t'), '.1f')} | {pct(r.get('peak_fraction_1t'))} | "
+                     f"{fmt(r.get('gflops_2t'), '.1f')} | {pct(r.get('peak_fraction_2t'))} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> list[dict]:
     p = argparse.ArgumentParser(prog="python -m apr_small.course.bench", description=__doc__.splitlines()[0])
     p.add_argument("--image-size", type=int, default=64)
@@ -126,7 +251,17 @@ def main(argv: list[str] | None = None) -> list[dict]:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--no-paper", action="store_true", help="skip building the paper-size models")
+    p.add_argument("--steps", action="store_true",
+                   help="the training-step table of every family at its book configuration instead")
+    p.add_argument("--families", nargs="*", default=None, help="with --steps: these protocol families only")
+    p.add_argument("--timed-steps", type=int, default=20, help="with --steps: steps timed per family and thread count")
     a = p.parse_args(argv)
+    if a.steps:
+        t0 = time.perf_counter()
+        table = step_table(a.families, steps=a.timed_steps)
+        print(format_step_table(table))
+        print(f"({time.perf_counter() - t0:.1f} s, torch {torch.__version__})")
+        return table["rows"]
     if a.threads:
         torch.set_num_threads(a.threads)
     t0 = time.perf_counter()
