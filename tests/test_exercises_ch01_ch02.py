@@ -48,9 +48,20 @@ def hamilton(p, q):
 def test_quat_mul_catches_the_wrong_order_and_random_signs(capsys):
     assert check_quat_mul(hamilton, strict=True)
     assert check_quat_mul(G.quat_mul, strict=True)  # canonical w >= 0 is accepted
-    fails_with(check_quat_mul, lambda p, q: hamilton(q, p), capsys, "quat_mul(p, q)")
+    fails_with(check_quat_mul, lambda p, q: hamilton(q, p), capsys, "the product in the other order")
     fails_with(check_quat_mul, lambda p, q: hamilton(p, q) * torch.where(p[:, :1] < 0, -1.0, 1.0),
                capsys, "sign is flipped")
+
+
+def test_quat_mul_names_a_conjugated_factor(capsys):
+    conj = torch.tensor([1.0, -1.0, -1.0, -1.0], dtype=torch.float64)
+    fails_with(check_quat_mul, lambda p, q: hamilton(p * conj, q), capsys, "p* ⊗ q, with p conjugated")
+    fails_with(check_quat_mul, lambda p, q: hamilton(p, q * conj), capsys, "p ⊗ q*, with q conjugated")
+
+
+def test_rotation_error_names_radians(capsys):
+    fails_with(check_rotation_error_deg, lambda a, b: torch.deg2rad(G.rotation_error_deg(a, b)), capsys,
+               "in radians: the exercise asks for degrees")
 
 
 def test_quat_mul_catches_float32_precision_loss(capsys):

@@ -442,3 +442,17 @@ def test_locked_cells_are_restored_before_execution(tmp_path):
     restored = grading.restore_locked(deleted, source)
     ids = [c.metadata.get("nbgrader", {}).get("grade_id") for c in restored.cells]
     assert ids.index(test_id) == ids.index("ex-01-hamilton-code") + 1  # put back where it was
+
+
+def test_student_option_regenerates_only_that_students_feedback(tmp_path, monkeypatch, capsys):
+    """--student X grades X and writes X's feedback, not every student's."""
+    (tmp_path / "source" / "01_mini").mkdir(parents=True)
+    calls = []
+    monkeypatch.setattr(grading, "autograde", lambda course, a, students, *args, **kw:
+                        {s: grading.Outcome("graded") for s in students})
+    monkeypatch.setattr(grading, "nbgrader", lambda course, *args, **kw: calls.append(args) or 0)
+    monkeypatch.setattr(grading, "scores", lambda course, a: {"alice": {
+        "score": 2, "max_score": 2, "code_score": 1, "max_code_score": 1, "needs_manual_grade": False}})
+    assert grading.main([str(tmp_path), "01_mini", "--student", "alice"]) == 0
+    assert calls == [("generate_feedback", "01_mini", "--student", "alice", "--force")]
+    assert capsys.readouterr().out.strip() == "alice: 2 / 2 points; autograded code 1 / 1"

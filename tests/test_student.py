@@ -115,7 +115,7 @@ def test_strip_solutions_leaves_stubs_and_checker_calls(tmp_path):
     for kept in ("x = 1", "Why?", "Write `quat_mul_mine`", "## After", "y = 2"):
         assert kept in text, kept
     stubs = [c for c in nb.cells if student.is_stub(c)]
-    assert [c.source for c in stubs] == [exercises.check_quat_mul.stub() + "\n" + "check_quat_mul(quat_mul_mine)",
+    assert [c.source for c in stubs] == [exercises.check_quat_mul.stub() + "\n" + "check_quat_mul(quat_mul_mine);",
                                          student.PLACEHOLDER.rstrip("\n")]
     ns = {"check_quat_mul": exercises.check_quat_mul}
     exec(stubs[0].source, ns)  # runs: the checker reports the NotImplementedError, no NameError
@@ -184,7 +184,7 @@ def test_real_chapters_make_plain_student_notebooks(tmp_path):
             if student.is_stub(cell):
                 by_label[cell.metadata["apr_small"]["exercise"]] = cell.source
     for c in exercises.REGISTRY.values():
-        assert f"def {c.function}:" in by_label[c.exercise] and c.call() in by_label[c.exercise]
+        assert f"def {c.function}:" in by_label[c.exercise] and f"{c.call()};" in by_label[c.exercise]
     rotations = nbformat.read(tmp_path / "01_rotations.ipynb", as_version=4)
     text = "\n".join(c.source for c in rotations.cells)
     assert "### <a id=\"ex-01-hamilton\"></a>Exercise 1.1: The Hamilton product" in text

@@ -217,6 +217,18 @@ def assert_close(actual, expected, what: str, atol: float = 1e-5, rtol: float = 
         raise AssertionError(f"{what}: largest difference from the expected value is {diff:.3g}.{hint}")
 
 
+def name_the_slip(actual, slips: dict[str, torch.Tensor], what: str, atol: float = 1e-6) -> None:
+    """Raise ``AssertionError`` naming the slip when ``actual`` equals one of ``slips`` (the answers a
+    classic mistake gives: the product in the other order, a conjugate, radians for degrees, ...),
+    so that a student reads which mistake, not only the largest difference. ``slips`` maps a
+    sentence saying what was done to the tensor that mistake produces."""
+    actual = as_tensor(actual, what).detach()
+    for said, wrong in slips.items():
+        wrong = wrong.to(actual.dtype) if actual.is_floating_point() else wrong
+        if actual.shape == wrong.shape and torch.allclose(actual, wrong, atol=atol, rtol=0.0):
+            raise AssertionError(f"{what}: {said}")
+
+
 def _load_chapter_modules() -> None:
     for info in sorted(pkgutil.iter_modules(__path__), key=lambda m: m.name):
         if info.name.startswith("ch"):

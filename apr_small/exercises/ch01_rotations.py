@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
-from . import assert_close, checker, output_tensor as _output
+from . import assert_close, checker, name_the_slip, output_tensor as _output
 
 __all__ = ["check_quat_mul", "check_quat_to_matrix", "check_rotation_error_deg", "check_quat_log"]
 
@@ -57,6 +57,15 @@ def check_quat_mul(fn):
     # (no sign fixing), so this is the Hamilton product p ⊗ q with its own sign
     exact = _from_scipy(_to_scipy(p) * _to_scipy(q))
     out = _output(fn(p, q), (64, 4), "quat_mul(p, q)")
+    conj = torch.tensor([1.0, -1.0, -1.0, -1.0], dtype=p.dtype)
+    slips = {"this is q ⊗ p, the product in the other order: the Hamilton product does not commute "
+             "(p ⊗ q applies q first, then p)": _from_scipy(_to_scipy(q) * _to_scipy(p)),
+             "this is p* ⊗ q, with p conjugated (the inverse of p): check the signs of p's vector part":
+                 _from_scipy(_to_scipy(p * conj) * _to_scipy(q)),
+             "this is p ⊗ q*, with q conjugated (the inverse of q): check the signs of q's vector part":
+                 _from_scipy(_to_scipy(p) * _to_scipy(q * conj))}
+    name_the_slip(_align_sign(out, exact), {k: _align_sign(v, exact) for k, v in slips.items()},
+                  "quat_mul(p, q)", atol=1e-9)
     # compare up to the sign q ~ -q first ...
     assert_close(_align_sign(out, exact), exact, "quat_mul(p, q) (up to sign)", atol=1e-9)
     # ... then exactly: the Hamilton product of unit quaternions has one definite sign.
@@ -107,6 +116,10 @@ def check_rotation_error_deg(fn):
                              "use the absolute value |<q_hat, q>|")
     if torch.allclose(out, expected / 2.0, atol=1e-4):
         raise AssertionError("the error is half the rotation angle: it is 2 acos|<q_hat, q>|")
+    name_the_slip(out, {"the error is in radians: the exercise asks for degrees (torch.rad2deg)":
+                        torch.deg2rad(expected),
+                        "the error is half the angle, in radians: it is 2 acos|<q_hat, q>|, in degrees":
+                        torch.deg2rad(expected) / 2.0}, "rotation_error_deg(q_hat, q)", atol=1e-6)
     assert_close(out, expected, "rotation_error_deg(q_hat, q) in degrees", atol=1e-4, rtol=1e-6)
     q_scaled = 3.0 * q
     assert_close(_output(fn(q_hat, q_scaled), (48,), "rotation_error_deg(q_hat, 3 q)"), expected,

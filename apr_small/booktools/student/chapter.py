@@ -157,7 +157,8 @@ def _stub_cell(label: str):
     checkers = exercises.for_exercise(label)
     if checkers:
         stubs = dict.fromkeys(c.stub() for c in checkers)
-        source = "\n\n".join(stubs) + "\n" + "\n".join(c.call() for c in checkers)
+        # each call ends with ';': the checker prints its verdict, and Jupyter would echo True/False after it
+        source = "\n\n".join(stubs) + "\n" + "\n".join(f"{c.call()};" for c in checkers)
     else:
         source = PLACEHOLDER
     cell = nbformat.v4.new_code_cell(source.rstrip("\n"))
@@ -176,7 +177,7 @@ def strip_solutions(nb):
     Every ``{solution}`` block and every cell between ``{solution-start}`` and
     ``{solution-end}`` is removed. A gated solution's place is taken by one code cell (see
     :func:`is_stub`) with a stub of each function the exercise asks for and its checker
-    call, ``check_quat_mul(quat_mul_mine)``, from the checker registry; an exercise
+    call, ``check_quat_mul(quat_mul_mine);``, from the checker registry; an exercise
     without a checker gets a commented placeholder.
     """
     out = copy.deepcopy(nb)

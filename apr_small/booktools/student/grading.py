@@ -234,6 +234,8 @@ def nbgrader(course: Path, *args: str, timeout: float | None = None, env: dict |
     bin_dir = Path(sys.executable).parent  # nbgrader calls `alembic` from PATH: use this environment's
     env = child_env(env)
     env["PATH"] = os.pathsep.join([str(bin_dir), env.get("PATH", "")])
+    # nbgrader's own SQLAlchemy deprecation warnings (nine lines per student) tell an instructor nothing
+    env.setdefault("PYTHONWARNINGS", "ignore::DeprecationWarning,ignore::PendingDeprecationWarning")
     proc = subprocess.Popen([str(bin_dir / "nbgrader"), *args], cwd=course, env=env, start_new_session=True)
     try:
         return proc.wait(timeout=timeout)
@@ -632,8 +634,9 @@ def main(argv: list[str] | None = None) -> int:
                                  cell_timeout=args.cell_timeout, sandbox=not args.no_sandbox)
     except SandboxUnavailable as err:
         return refuse(str(err))
-    if not args.no_feedback:
-        nbgrader(args.course, "generate_feedback", args.assignment, "--force")
+    if not args.no_feedback:  # for the students graded now only (--student X: X's feedback, nobody else's)
+        for student in outcomes:
+            nbgrader(args.course, "generate_feedback", args.assignment, "--student", student, "--force")
     points = scores(args.course, args.assignment)
     for student, outcome in outcomes.items():
         s = points.get(student)
