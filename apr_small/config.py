@@ -144,9 +144,9 @@ def chapter() -> str | None:
 def grade_record() -> Path | None:
     """The grading record file (``$APR_GRADE_RECORD``), or None outside grading.
 
-    Set only inside the grading sandbox (:mod:`apr_small.booktools.student.sandbox`): there a
+    Set only inside the grading sandbox (``apr_small.booktools.student.sandbox``): there a
     checker does not judge, it appends what the student's function returned on its inputs
-    to this file (:mod:`apr_small.exercises.record`), and the grader judges it outside.
+    to this file (``apr_small.exercises.record``), and the grader judges it outside.
     """
     value = _env("APR_GRADE_RECORD")
     return Path(value).expanduser() if value else None
@@ -201,12 +201,12 @@ def child_env(base: Mapping[str, str] | None = None, **overrides: str | int | Pa
     return env
 
 
-#: the largest seed: torch stores a seed as a 64-bit integer, and a run adds its epoch to it
-MAX_SEED = 2**32 - 1  # NumPy takes 32-bit seeds: a larger one would repeat a smaller one's numbers
+#: the largest seed: NumPy takes 32-bit seeds, so a larger one would repeat a smaller one's numbers
+MAX_SEED = 2**32 - 1
 
 
 def check_seed(seed, source: str = "seed") -> int:
-    """``seed`` if it is an integer in ``0 .. MAX_SEED``; ``ValueError`` naming ``source`` and the range otherwise."""
+    """``seed`` if it is an integer from 0 to :data:`MAX_SEED`; ``ValueError`` naming ``source`` and the range otherwise."""
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= int(seed) <= MAX_SEED:
         raise ValueError(f"{source}={seed!r} is not a seed; use an integer from 0 to {MAX_SEED} (2**32 - 1)")
     return int(seed)
@@ -215,7 +215,7 @@ def check_seed(seed, source: str = "seed") -> int:
 def seed_everything(seed: int) -> torch.Generator:
     """Seed Python, NumPy and torch; return a torch ``Generator`` seeded with ``seed``.
 
-    ``seed``: an integer in ``0 .. MAX_SEED`` (:func:`check_seed`; ``ValueError`` otherwise).
+    ``seed``: an integer from 0 to :data:`MAX_SEED` (:func:`check_seed`; ``ValueError`` otherwise).
     Also switches torch to deterministic algorithms where they exist, so the same seed
     gives the same numbers on every run of the same machine.
     """

@@ -61,3 +61,22 @@ def test_format_step_table_shows_errors_and_percentages():
     text = bench.format_step_table(table)
     assert "| posenet | 32 | 1.00 | 50.0 | – | 20.0 | 50 % | – | – |" in text
     assert "| x | boom |" in text and "40.0 ms per reference step" in text
+
+
+def test_the_saved_step_table_is_not_counted_as_a_training_run(monkeypatch):
+    from apr_small.booktools.sphinx.runs import collect_runs
+
+    def measure(save=True):
+        assert not save, "the step table must not overwrite the build's speed index"
+        return {"reference_step_ms": 40.0, "conv_peak_gflops_1t": 40.0, "conv_peak_gflops_2t": 70.0,
+                "measured_at": "now"}
+
+    monkeypatch.setattr(speed, "measure", measure)
+    monkeypatch.setattr(bench, "step_row", lambda family, scene, steps, peak: {"family": family, "peak": peak})
+    from apr_small.course.results import save_result
+
+    save_result("speed_index", {"reference_step_ms": 55.0})
+    bench.step_table(["posenet"], steps=1)
+    assert load_result("bench_steps")["metrics"]["rows"][0]["family"] == "posenet"
+    assert load_result("speed_index")["metrics"]["reference_step_ms"] == 55.0   # the build's own index is kept
+    assert collect_runs() == {}

@@ -204,7 +204,9 @@ def step_row(family: str, scene: str = "office", thread_counts=(1, 2), steps: in
 def step_table(families: list[str] | None = None, scene: str = "office", steps: int = 20,
                save: bool = True) -> dict:
     """:func:`step_row` for ``families`` (default: every protocol row), with the speed index and the
-    conv peak measured first; saved as the ``bench_steps`` result. Returns ``{"rows", "speed"}``."""
+    conv peak measured first (kept in this table only: the ``speed_index`` result stays the one
+    ``make book`` measured before the chapters ran); saved as the ``bench_steps`` result.
+    Returns ``{"rows", "speed"}``."""
     from .protocols import PROTOCOLS
     from .speed import measure
 
@@ -212,12 +214,12 @@ def step_table(families: list[str] | None = None, scene: str = "office", steps: 
     unknown = [n for n in names if n not in PROTOCOLS]
     if unknown:
         raise ValueError(f"unknown famil{'y' if len(unknown) == 1 else 'ies'} {unknown}; known: {list(PROTOCOLS)}")
-    speed = measure(save=save)
+    speed = measure(save=False)  # the build's speed index is the one measured before the chapters ran
     peak = {1: speed["conv_peak_gflops_1t"], 2: speed["conv_peak_gflops_2t"]}
     rows = [step_row(n, scene, steps=steps, peak=peak) for n in names]
     out = {"rows": rows, "speed": speed}
     if save:
-        save_result("bench_steps", out, {"scene": scene, "steps": steps, "torch": torch.__version__})
+        save_result("bench_steps", out, {"scene": scene, "timed_steps": steps, "torch": torch.__version__})
     return out
 
 
