@@ -324,11 +324,14 @@ def test_real_chapters_make_valid_nbgrader_sources(tmp_path):
     shutil.copytree(ROOT / "book", tmp_path / "repo" / "book")
     shutil.copytree(ROOT / "chapters", tmp_path / "repo" / "chapters")
     grading.write_course(tmp_path / "repo", course)
+    grading.write_course(tmp_path / "repo", tmp_path / "again")   # written twice: the same cell ids
     for stem, chapter in chapters.items():
         if not chapter.exercises:
             continue
         nb = nbformat.read(course / "source" / stem / f"{stem}.ipynb", as_version=4)
         nbformat.validate(nb)
+        again = nbformat.read(tmp_path / "again" / "source" / stem / f"{stem}.ipynb", as_version=4)
+        assert [c.id for c in nb.cells] == [c.id for c in again.cells], stem
         ids = [c.metadata["nbgrader"]["grade_id"] for c in nb.cells if "nbgrader" in c.metadata]
         assert len(ids) == len(set(ids)), stem
         tests = [c for c in nb.cells if c.metadata.get("nbgrader", {}).get("locked")]

@@ -220,3 +220,11 @@ def _markdown_like(cell, source: str):
     import nbformat
 
     return nbformat.v4.new_markdown_cell(source.strip("\n") + "\n", metadata=copy.deepcopy(cell.metadata))
+
+
+def stable_cell_ids(nb, stem: str) -> None:
+    """Number ``nb``'s cells ``<chapter>-<k>`` (``06-000``, ...): the same ids on every build, where
+    nbformat's new cells would get random ones (and a re-released notebook would differ in every cell)."""
+    prefix = stem.split("_")[0]
+    for k, cell in enumerate(nb.cells):
+        cell["id"] = f"{prefix}-{k:03d}"

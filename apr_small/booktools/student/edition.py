@@ -32,7 +32,7 @@ from pathlib import Path
 from ...config import budget, child_env
 from ..toc import toc_chapters
 from .book import book_chapters, book_citations
-from .chapter import Chapter, is_stub, strip_solutions
+from .chapter import Chapter, is_stub, stable_cell_ids, strip_solutions
 from .plain import References, plain_markdown
 
 #: front-matter pages that stay out of the student HTML
@@ -95,14 +95,6 @@ def student_notebook(nb, chapters: dict[str, Chapter], stem: str, citations: dic
     nb.cells.insert(0, nbformat.v4.new_markdown_cell(_header(chapters[stem], executed, budget)))
     stable_cell_ids(nb, stem)
     return nb
-
-
-def stable_cell_ids(nb, stem: str) -> None:
-    """Number ``nb``'s cells ``<chapter>-<k>`` (``06-000``, ...): the same ids on every build, where
-    nbformat's new cells would get random ones (and a re-released notebook would differ in every cell)."""
-    prefix = stem.split("_")[0]
-    for k, cell in enumerate(nb.cells):
-        cell["id"] = f"{prefix}-{k:03d}"
 
 
 def execute_notebook(nb, cwd: Path, timeout: int = 900):

@@ -56,7 +56,8 @@ from typing import TYPE_CHECKING
 
 from ...config import BUDGETS, child_env
 from . import sandboxed_run
-from .chapter import Chapter, PLACEHOLDER, _GATED_END, _GATED_START, _PLAIN_SOLUTION, directive_options
+from .chapter import (Chapter, PLACEHOLDER, _GATED_END, _GATED_START, _PLAIN_SOLUTION, directive_options,
+                      stable_cell_ids)
 from .plain import References, plain_markdown
 from .sandbox import MAX_NOTEBOOK_BYTES, Limits, SandboxRun, SandboxUnavailable, check_sandbox, run_submission
 
@@ -199,7 +200,8 @@ def nbgrader_notebook(nb, chapters: dict[str, Chapter], stem: str, citations: di
         raise ValueError(f"{stem}: the {{solution-start}} of {gated['label']!r} has no {{solution-end}}")
     out = nbformat.v4.new_notebook(cells=cells, metadata=dict(nb.metadata))
     out.metadata.pop("jupytext", None)
-    out.metadata["kernelspec"] = {"display_name": "Python 3", "language": "python", "name": "python3"}
+    out.metadata["kernelspec"] = {"display_name": "Python 3 (ipykernel)", "language": "python", "name": "python3"}
+    stable_cell_ids(out, stem)  # the same ids every time the course is written
     return out
 
 
