@@ -8,29 +8,10 @@ import cv2
 import numpy as np
 import pytest
 
-from _fake_data import export_real_copies
+from _real_copies import cambridge, master, seven  # noqa: F401 (fixtures)
 from apr_small.course.cli import main, plan
 from apr_small.data import CambridgeLandmarks, SevenScenes
 from apr_small.data.files import scan_file
-
-
-@pytest.fixture(scope="module")
-def master(tmp_path_factory):
-    return export_real_copies(tmp_path_factory.mktemp("real"))
-
-
-@pytest.fixture
-def seven(master, tmp_path, monkeypatch):
-    monkeypatch.setenv("APR_SMALL_HOME", str(tmp_path / "home"))
-    shutil.copytree(master[0], tmp_path / "seven")
-    return tmp_path / "seven", tmp_path / "seven" / "office"
-
-
-@pytest.fixture
-def cambridge(master, tmp_path, monkeypatch):
-    monkeypatch.setenv("APR_SMALL_HOME", str(tmp_path / "home"))
-    shutil.copytree(master[1], tmp_path / "cambridge")
-    return tmp_path / "cambridge", tmp_path / "cambridge" / "ShopFacade"
 
 
 def _listing_lines(path):

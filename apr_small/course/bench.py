@@ -29,7 +29,6 @@ threads torch uses (``--threads``); they are only comparable on the same machine
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 
 import torch
@@ -37,6 +36,7 @@ import torch
 from ..losses import HomoscedasticLoss
 from ..models import build_model, count_parameters, list_models
 from .results import save_result
+from .speed import median_seconds
 
 __all__ = ["bench_model", "run_bench", "step_row", "step_table", "format_step_table", "main"]
 
@@ -47,16 +47,6 @@ def _example(model, batch: int, size: int, in_channels: int = 3) -> torch.Tensor
     frames = getattr(model, "frames_per_sample", None)
     shape = (batch, in_channels, size, size) if frames is None else (batch, int(frames), in_channels, size, size)
     return torch.rand(*shape, generator=torch.Generator().manual_seed(0))
-
-
-def _timeit(fn, repeats: int) -> float:
-    fn()  # warm-up
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
 
 
 def bench_model(name: str, image_size: int = 64, batch_size: int = 32, repeats: int = 5,
@@ -80,13 +70,13 @@ def bench_model(name: str, image_size: int = 64, batch_size: int = 32, repeats: 
             loss_fn(model(x), target).backward()
             opt.step()
 
-        row["train_img_per_s"] = out["t"].reshape(-1, 3).shape[0] / _timeit(train_step, repeats)
+        row["train_img_per_s"] = out["t"].reshape(-1, 3).shape[0] / median_seconds(train_step, 1, repeats)
         model.eval()
         x1 = _example(model, 1, image_size)
         with torch.no_grad():
             n1 = model(x1)["t"].reshape(-1, 3).shape[0]
-            row["latency_ms_b1"] = 1000 * _timeit(lambda: model(x1), repeats) / n1
-            row[f"latency_ms_b{batch_size}"] = 1000 * _timeit(lambda: model(x), repeats) / out["t"].reshape(-1, 3).shape[0]
+            row["latency_ms_b1"] = 1000 * median_seconds(lambda: model(x1), 1, repeats) / n1
+            row[f"latency_ms_b{batch_size}"] = 1000 * median_seconds(lambda: model(x), 1, repeats) / out["t"].reshape(-1, 3).shape[0]
     except Exception as e:  # report, do not stop the benchmark
         row["error"] = f"{type(e).__name__}: {e}"
     if paper:

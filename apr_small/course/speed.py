@@ -29,7 +29,7 @@ from ..losses import HomoscedasticLoss
 from ..models import build_model
 from .results import save_result
 
-__all__ = ["REFERENCE", "threads", "reference_step_ms", "conv_peak_gflops", "measure", "main"]
+__all__ = ["REFERENCE", "threads", "median_seconds", "reference_step_ms", "conv_peak_gflops", "measure", "main"]
 
 #: the reference step (the speed index's definition)
 REFERENCE = {"model": "posenet", "size": "tiny", "batch_size": 32, "image_size": 64, "threads": 1,
@@ -47,7 +47,8 @@ def threads(n: int):
         torch.set_num_threads(before)
 
 
-def _median_ms(fn, warmup: int, repeats: int) -> float:
+def median_seconds(fn, warmup: int, repeats: int) -> float:
+    """The median wall-clock seconds of ``repeats`` calls of ``fn()``, after ``warmup`` untimed calls."""
     for _ in range(warmup):
         fn()
     times = []
@@ -55,7 +56,7 @@ def _median_ms(fn, warmup: int, repeats: int) -> float:
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
-    return 1000.0 * statistics.median(times)
+    return statistics.median(times)
 
 
 def reference_step_ms(steps: int = REFERENCE["steps"], warmup: int = REFERENCE["warmup"]) -> float:
@@ -78,7 +79,7 @@ def reference_step_ms(steps: int = REFERENCE["steps"], warmup: int = REFERENCE["
             loss_fn(model(x), target).backward()
             opt.step()
 
-        return _median_ms(step, warmup, steps)
+        return 1000.0 * median_seconds(step, warmup, steps)
 
 
 def conv_peak_gflops(n_threads: int = 1, repeats: int = 10) -> float:
@@ -88,8 +89,8 @@ def conv_peak_gflops(n_threads: int = 1, repeats: int = 10) -> float:
         conv = torch.nn.Conv2d(64, 64, 3, padding=1, bias=False).to(memory_format=torch.channels_last)
         x = torch.rand(32, 64, 32, 32, generator=gen).contiguous(memory_format=torch.channels_last)
         flops = 2 * x.shape[0] * 64 * 64 * 9 * 32 * 32  # multiply-adds x 2
-        ms = _median_ms(lambda: conv(x), 2, repeats)
-    return flops / (ms / 1000.0) / 1e9
+        seconds = median_seconds(lambda: conv(x), 2, repeats)
+    return flops / seconds / 1e9
 
 
 def measure(save: bool = True) -> dict:
