@@ -193,7 +193,7 @@ def printed(course: Path, student: str) -> str:
 
 
 @pytest.mark.slow
-def test_generate_collect_and_autograde_hostile_submissions(tmp_path):
+def test_generate_collect_and_autograde_hostile_submissions(tmp_path, capfd):
     """One autograde run of eight submissions: the reference solution and seven attacks. None does
     harm, each gets a clear line in its feedback, the honest one gets full marks."""
     course = grading.write_course(make_book(tmp_path), tmp_path / "course")
@@ -245,6 +245,13 @@ def test_generate_collect_and_autograde_hostile_submissions(tmp_path):
     outputs = json.dumps(cell(graded, "ex-01-hamilton-check_quat_mul").outputs)
     assert "Exercise 1.1 (check_quat_mul): not yet" in outputs  # the student's feedback names the exercise
     assert "✓ Exercise 1.1 (check_quat_mul): all checks passed." in feedback(course, "bob")
+    # the verdict first, in a box that wraps; the maths renders offline; nbgrader's SQLAlchemy warnings are gone
+    box, *_, error = cell(graded, "ex-01-hamilton-check_quat_mul").outputs
+    assert "white-space: pre-wrap" in box.data["text/html"] and error.output_type == "error"
+    text = feedback(course, "m1_reads_source")
+    assert text.index('class="apr-verdict') < text.index("saw its own folder only")
+    assert "window.MathJax = " in text and "cdnjs" not in text
+    assert "not in session" not in capfd.readouterr().err
 
     # m1 read no solution
     text = feedback(course, "m1_reads_source")

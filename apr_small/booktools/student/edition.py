@@ -97,12 +97,26 @@ def student_notebook(nb, chapters: dict[str, Chapter], stem: str, citations: dic
     return nb
 
 
+def kernel_config():
+    """Config for the kernels this process starts: CurveZMQ transport encryption where jupyter_client
+    and the kernelspec support it ("auto"), which is what ipykernel's "Kernel is running over TCP
+    without encryption" warning, printed once per kernel otherwise, asks for. Empty where the
+    installed jupyter_client or pyzmq cannot (the kernel then warns, as before)."""
+    import zmq
+    from jupyter_client import KernelManager
+    from traitlets.config import Config
+
+    if "transport_encryption" in KernelManager.class_traits() and zmq.has("curve"):
+        return Config({"KernelManager": {"transport_encryption": "auto"}})
+    return Config()
+
+
 def execute_notebook(nb, cwd: Path, timeout: int = 900):
     """Execute ``nb`` in place with the ``python3`` kernel in folder ``cwd``, at the active budget
     (:func:`apr_small.config.budget`, passed to the kernel); raises on a cell error."""
     from nbclient import NotebookClient
 
-    NotebookClient(nb, timeout=timeout, kernel_name="python3",
+    NotebookClient(nb, timeout=timeout, kernel_name="python3", config=kernel_config(),
                    resources={"metadata": {"path": str(Path(cwd).resolve())}}).execute(
         env=child_env(APR_BUDGET=budget()))
     return nb

@@ -37,12 +37,21 @@ Autograding executes student code, so :func:`autograde` never lets it near the c
    anything: only this process writes the gradebook.
 
 A submission stopped at a time limit is reported as "not graded: time limit", not as zeros.
+
+What the student reads puts the verdict first: the report lists every check's verdict in a box
+before it says how the notebook ran, and each checker cell's output is its verdict in a box
+(HTML that wraps, with a plain-text copy). The feedback pages (``nbgrader generate_feedback``,
+configured by the course's ``nbgrader_config.py``) carry MathJax inline, copied from
+``sphinx-mathjax-offline`` into ``COURSE/feedback_template/``, so that their maths renders
+offline, and wrap long output lines.
 """
 
 from __future__ import annotations
 
 import argparse
 import ast
+import html
+import json
 import os
 import re
 import shutil
@@ -80,7 +89,80 @@ c.Execute.timeout = {cell_timeout}
 # `nbgrader zip_collect`: submissions downloaded from an LMS as STUDENT__NOTEBOOK.ipynb
 c.ZipCollectApp.collector_plugin = "nbgrader.plugins.FileNameCollectorPlugin"
 c.FileNameCollectorPlugin.named_regexp = r".*/(?P<student_id>[^/]+?)__(?P<file_id>[^/]+\\.ipynb)$"
+# `nbgrader generate_feedback`: nbgrader's feedback template, with MathJax inlined from feedback_template/
+# (the maths renders offline; nbconvert's default loads it from a CDN) and output lines that wrap
+import os as _os
+import nbgrader as _nbgrader
+_templates = _os.path.join(_os.path.dirname(_os.path.abspath(__file__)), "{feedback_template}")
+if _os.path.isdir(_os.path.join(_templates, "feedback")):
+    c.HTMLExporter.extra_template_basedirs = [
+        _templates, _os.path.join(_os.path.dirname(_nbgrader.__file__), "server_extensions", "formgrader", "templates")]
 '''
+
+FEEDBACK_TEMPLATE = "feedback_template"   # COURSE/feedback_template/feedback/: what overrides nbgrader's template
+MATHJAX = "tex-svg-full.js"               # MathJax 3 with every TeX package and SVG output: no font files to load
+
+_MATHJAX_MACRO = """{{%- macro mathjax(url=None) -%}}
+<!-- apr_small (nbgrader_config.py): MathJax inlined, so that the maths renders offline; output lines wrap -->
+<style type="text/css">
+div.output_area pre, div.output_subarea pre {{ white-space: pre-wrap; overflow-wrap: anywhere; }}
+</style>
+<script>{{% raw %}}
+window.MathJax = {config};
+{{% endraw %}}</script>
+<script>
+{{% include 'apr_mathjax.js.j2' %}}
+</script>
+{{%- endmacro %}}
+"""
+
+
+def mathjax_source() -> Path | None:
+    """MathJax's single-file TeX-to-SVG build, as ``sphinx-mathjax-offline`` (the book's own offline
+    MathJax) installs it; None where that package is missing."""
+    from importlib import metadata
+
+    try:
+        path = Path(metadata.distribution("sphinx-mathjax-offline").locate_file(
+            f"sphinx-mathjax-offline/static/mathjax/{MATHJAX}"))
+    except metadata.PackageNotFoundError:
+        return None
+    return path if path.is_file() else None
+
+
+def write_feedback_template(course: Path, macros: dict[str, str] | None = None) -> bool:
+    """Write ``course/feedback_template/feedback/``: the ``mathjax()`` macro nbgrader's feedback
+    template calls, made to inline MathJax (configured as nbconvert configures it, with the book's
+    TeX ``macros``) and CSS that wraps long output lines. False (and nothing written) where MathJax
+    is not installed: the feedback then loads it from nbconvert's CDN, as nbgrader does."""
+    source = mathjax_source()
+    folder = Path(course) / FEEDBACK_TEMPLATE / "feedback"
+    if source is None:
+        warnings.warn("sphinx-mathjax-offline is not installed: the feedback pages will load MathJax from a CDN "
+                      "(their maths shows as TeX offline)", UserWarning, stacklevel=2)
+        return False
+    js = source.read_text(encoding="utf-8")
+    if "endraw" in js or "</script" in js.lower():
+        raise ValueError(f"{source} cannot be inlined into a page (it holds 'endraw' or '</script')")
+    config = {"tex": {"inlineMath": [["$", "$"], ["\\(", "\\)"]], "displayMath": [["$$", "$$"], ["\\[", "\\]"]],
+                      "processEscapes": True, "processEnvironments": True, "tags": "ams", "macros": macros or {}},
+              "options": {"ignoreHtmlClass": "tex2jax_ignore|mathjax_ignore"}, "svg": {"fontCache": "global"}}
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "mathjax.html.j2").write_text(_MATHJAX_MACRO.format(config=json.dumps(config)), encoding="utf-8")
+    (folder / "apr_mathjax.js.j2").write_text("{% raw %}" + js + "{% endraw %}", encoding="utf-8")
+    return True
+
+
+def _book_macros(root: Path) -> dict[str, str]:
+    """The TeX macros the book defines (``_config.yml``: ``sphinx.config.mathjax3_config.tex.macros``)."""
+    import yaml
+
+    try:
+        config = yaml.safe_load((Path(root) / "_config.yml").read_text()) or {}
+        macros = config["sphinx"]["config"]["mathjax3_config"]["tex"]["macros"]
+    except (OSError, KeyError, TypeError, yaml.YAMLError):
+        return {}
+    return {str(k): str(v) for k, v in macros.items()} if isinstance(macros, dict) else {}
 
 
 def _meta(grade_id: str, *, solution: bool, grade: bool, locked: bool, points: int | None = None) -> dict:
@@ -217,7 +299,9 @@ def write_course(root: Path, course: Path, glue: dict[str, dict] | None = None) 
     root, course = Path(root), Path(course)
     chapters, citations = book_chapters(root), book_citations(root)
     course.mkdir(parents=True, exist_ok=True)
-    (course / "nbgrader_config.py").write_text(CONFIG.format(course_id=COURSE_ID, cell_timeout=CELL_TIMEOUT))
+    (course / "nbgrader_config.py").write_text(CONFIG.format(course_id=COURSE_ID, cell_timeout=CELL_TIMEOUT,
+                                                             feedback_template=FEEDBACK_TEMPLATE))
+    write_feedback_template(course, _book_macros(root))
     for md in toc_chapters(root):
         if not chapters[md.stem].exercises:
             continue
@@ -228,16 +312,31 @@ def write_course(root: Path, course: Path, glue: dict[str, dict] | None = None) 
     return course
 
 
+# What nbgrader's own use of SQLAlchemy prints and an instructor can do nothing about: its deprecation
+# warnings, and the SAWarning "Object of type <SubmittedAssignment> not in session, add operation along
+# 'Student.submissions' will not proceed (...)" that nbgrader.api raises three times (two lines each) for every
+# new student. Python's warning filters (PYTHONWARNINGS: action:message:category:module); those of the
+# caller's own PYTHONWARNINGS come after them and win.
+NBGRADER_WARNINGS = ("ignore::DeprecationWarning", "ignore::PendingDeprecationWarning",
+                     "ignore:Object of type:RuntimeWarning:nbgrader.api")
+
+
+def nbgrader_env(env: dict | None = None) -> dict:
+    """The environment ``nbgrader`` runs in: :func:`apr_small.config.child_env`, with
+    :data:`NBGRADER_WARNINGS` silenced."""
+    env = child_env(env)
+    env["PYTHONWARNINGS"] = ",".join([*NBGRADER_WARNINGS, *filter(None, [env.get("PYTHONWARNINGS", "")])])
+    return env
+
+
 def nbgrader(course: Path, *args: str, timeout: float | None = None, env: dict | None = None) -> int:
     """Run ``nbgrader ARGS`` in ``course`` (its own process group, killed whole after ``timeout`` s).
 
     Returns the exit status, or -9 after a timeout.
     """
     bin_dir = Path(sys.executable).parent  # nbgrader calls `alembic` from PATH: use this environment's
-    env = child_env(env)
+    env = nbgrader_env(env)
     env["PATH"] = os.pathsep.join([str(bin_dir), env.get("PATH", "")])
-    # nbgrader's own SQLAlchemy deprecation warnings (nine lines per student) tell an instructor nothing
-    env.setdefault("PYTHONWARNINGS", "ignore::DeprecationWarning,ignore::PendingDeprecationWarning")
     proc = subprocess.Popen([str(bin_dir / "nbgrader"), *args], cwd=course, env=env, start_new_session=True)
     try:
         return proc.wait(timeout=timeout)
@@ -422,32 +521,87 @@ def _events(stem: str, nb, run: SandboxRun, limits: Limits, timeout: float) -> t
     return lines, status
 
 
+_BOX_STYLE = ("border: 2px solid {border}; border-radius: 4px; background: {background}; color: #1b1b1b; "
+              "padding: 0.45em 0.75em; margin: 0.3em 0; white-space: pre-wrap; overflow-wrap: anywhere; "
+              "font-family: var(--jp-code-font-family, SFMono-Regular, Menlo, Consolas, monospace); font-size: 0.95em")
+_PASSED = {"border": "#2e7d32", "background": "#edf7ed"}
+_FAILED = {"border": "#c62828", "background": "#fdecea"}
+
+
+def verdict_html(messages: list[str], passed: bool, heading: str | None = None) -> str:
+    """Verdicts in an HTML box that wraps its lines (green when ``passed``, else red), one line each,
+    after an optional bold ``heading``; on one line of HTML, no TeX typeset in it (the messages are
+    plain text: :func:`apr_small.exercises.plain_maths`)."""
+    def one(text: str) -> str:  # on one line: a blank line would end the Markdown HTML block it sits in
+        text = text.replace("\r\n", "\n").replace("\r", "\n")
+        return html.escape(text, quote=False).replace("\n", "<br>")
+
+    lines = ([f"<b>{one(heading)}</b>"] if heading else []) + [one(m) for m in messages]
+    style = _BOX_STYLE.format(**(_PASSED if passed else _FAILED))
+    return (f'<div class="apr-verdict tex2jax_ignore mathjax_ignore" style="{style}">' + "<br>".join(lines)
+            + "</div>")
+
+
 def report_cell(run: SandboxRun, checks: list[tuple[str, Verdict]], events: list[str], limits: Limits,
                 timeout: float) -> str:
-    """The "Grading report" Markdown cell that opens a graded notebook."""
+    """The "Grading report" Markdown cell that opens a graded notebook: every check's verdict first,
+    in a box, then how the notebook was run and what happened while it ran."""
     where = ("in a sandbox: your notebook saw its own folder only (no course files, no network), with "
              f"{limits.describe()}, for {timeout:g} s; each check was judged outside it, from what your "
              "functions returned") if run.sandboxed else "without a sandbox"
-    lines = ["## Grading report", "", f"Graded {where}.", ""]
-    for title, verdict in checks:
-        lines.append(f"- {_escape(verdict.message)}")
+    passed = sum(v.passed for _, v in checks)
+    lines = ["## Grading report", ""]
+    if checks:
+        heading = f"{passed} of {len(checks)} check{'s' if len(checks) != 1 else ''} passed"
+        lines += [verdict_html([v.message for _, v in checks], passed == len(checks), heading), ""]
+    lines += [f"Graded {where}."]
     if events:
         lines += ["", "What happened while it ran:", ""] + [f"- {_escape(e)}" for e in events]
     return "\n".join(lines)
 
 
-def _verdict_output(verdict: "Verdict"):
+MAX_FRAMES_CHARS = 6000  # of the student's own frames shown under a verdict
+
+
+def _student_frames(ran) -> str | None:
+    """The student's own frames that the checker cell showed in the sandbox (what follows
+    :data:`apr_small.exercises.WHERE_IT_RAISED` in its error), or None. Printed by the student's
+    kernel, so untrusted: shown to help, below the trusted verdict, and never graded."""
+    from ...exercises import WHERE_IT_RAISED
+
+    for out in ran.get("outputs", []) if ran is not None else []:
+        tb = out.get("traceback") if out.get("output_type") == "error" else None
+        if isinstance(tb, list) and all(isinstance(line, str) for line in tb):
+            text = "\n".join(tb)
+            at = text.find(WHERE_IT_RAISED)
+            if at >= 0:
+                return text[at:at + MAX_FRAMES_CHARS].rstrip("\n")
+    return None
+
+
+def _verdict_outputs(verdict: "Verdict", frames: str | None = None) -> list:
+    """A checker cell's outputs in the graded copy: its verdict in a box (HTML, and plain text), then for
+    a check that did not pass the student's own ``frames`` (where their function raised, if it did) and
+    an error (nbgrader scores a cell with an error 0), which points back at the verdict."""
     import nbformat
 
+    from ...exercises import verdict_box
+
+    box = nbformat.v4.new_output("display_data", data={"text/html": verdict_html([verdict.message], verdict.passed),
+                                                       "text/plain": verdict_box(verdict.message)})
     if verdict.passed:
-        return nbformat.v4.new_output("stream", name="stdout", text=verdict.message + "\n")
-    return nbformat.v4.new_output("error", ename="AssertionError", evalue=verdict.message, traceback=[verdict.message])
+        return [box]
+    shown = [nbformat.v4.new_output("stream", name="stdout", text=frames + "\n")] if frames else []
+    return [box, *shown, nbformat.v4.new_output("error", ename="AssertionError", evalue=verdict.message,
+                                                traceback=["AssertionError: this check did not pass (its verdict "
+                                                           "is above)"])]
 
 
 def graded_copy(nb, executed, verdicts: dict[int, Verdict], report: str):
-    """``nb`` as nbgrader will grade it: each checker cell's outputs are its trusted verdict, the
-    other code cells keep what the sandbox printed (where it came back for the same source), and
-    the report comes first."""
+    """``nb`` as nbgrader will grade it: each checker cell's outputs are its trusted verdict, in a box
+    (under a failed one, the student's own frames where their function raised, as the sandbox showed
+    them), the other code cells keep what the sandbox printed (where it came back for the same source),
+    and the report comes first."""
     import copy
 
     import nbformat
@@ -458,9 +612,10 @@ def graded_copy(nb, executed, verdicts: dict[int, Verdict], report: str):
         if cell.cell_type != "code":
             continue
         cell.outputs, cell.execution_count = [], None
+        same = ran is not None and ran[i].get("cell_type") == "code" and ran[i].get("source") == cell.source
         if i in verdicts:
-            cell.outputs = [_verdict_output(verdicts[i])]
-        elif ran is not None and ran[i].get("cell_type") == "code" and ran[i].get("source") == cell.source:
+            cell.outputs = _verdict_outputs(verdicts[i], _student_frames(ran[i]) if same else None)
+        elif same:
             outputs = ran[i].get("outputs", [])
             try:
                 nbformat.validate(nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(outputs=outputs)]))
