@@ -46,8 +46,9 @@ from .protocols import Protocol
 
 __all__ = ["scene_data", "novel_data", "condition_data", "default_image_size", "RunPlan", "run_key", "plan_run",
            "train_plan", "train_and_evaluate", "RunResult", "protocol_plan", "protocol_run", "protocol_runs",
-           "standard_run", "seed_runs", "seed_name", "baseline", "baseline_seeds", "HEADLINE_SEEDS",
-           "evaluate_novel", "WEIGHTS_NAME", "remember_weights", "verify_weights"]
+           "standard_run", "seed_runs", "seed_name", "free_first", "run_lock", "baseline", "baseline_seeds", "HEADLINE_SEEDS",
+           "evaluate_novel", "WEIGHTS_NAME", "remember_weights", "verify_weights", "real_source", "has_novel_split",
+           "has_conditions", "real_data_note", "REAL_DATA_SKIP", "NOT_ON_REAL_DATA"]
 
 
 def default_image_size() -> int:
@@ -67,7 +68,7 @@ def _split_kw(split: str, kw: dict) -> dict:
     return out
 
 
-def scene_data(scene: str, image_size: int | None = None, depth: bool = True, **kw):
+def scene_data(scene: str, image_size: int | None = None, depth: bool = True, synthetic: bool = False, **kw):
     """Train and test splits ``(train, test)`` of ``scene`` for the current budget.
 
     Uses :func:`apr_small.data.load_scene_for_chapter`, so ``APR_SEVEN_SCENES`` /
@@ -77,31 +78,83 @@ def scene_data(scene: str, image_size: int | None = None, depth: bool = True, **
     training split (e.g. ``n_seq``, ``frames_per_seq`` for a learning curve, ``seed``);
     the test split is always the protocol's, so runs with other training sets are tested
     on the same frames. ``depth=False`` leaves a real 7-Scenes copy's depth maps unread (a model
-    that takes RGB only); a synthetic scene always renders depth.
+    that takes RGB only); a synthetic scene always renders depth. ``synthetic=True``: the rendered
+    scene even where a real copy is configured, for an experiment that needs what only the
+    renderer knows (chapter 7's masks of the moving boxes).
     """
-    from ..data import load_scene_for_chapter
+    from ..data import SyntheticScene, load_scene_for_chapter
 
     size = image_size or default_image_size()
+    if synthetic:
+        return (SyntheticScene(scene, "train", image_size=size, **_split_kw("train", kw)),
+                SyntheticScene(scene, "test", image_size=size, **_split_kw("test", kw)))
     train = load_scene_for_chapter(scene, "train", image_size=size, depth=depth, **_split_kw("train", kw))
     test = load_scene_for_chapter(scene, "test", image_size=size, depth=depth, **_split_kw("test", kw))
     return train, test
 
 
+#: how every sentence that says a chapter skipped something on a real dataset starts (:func:`real_data_note`)
+REAL_DATA_SKIP = "Skipped on real data:"
+#: the text glued in place of a number that a real dataset cannot give (a chapter's skipped experiment)
+NOT_ON_REAL_DATA = "not available on real data"
+
+
+def real_source(scene: str) -> str | None:
+    """The environment variable (``"APR_SEVEN_SCENES"`` or ``"APR_CAMBRIDGE"``) that makes ``scene`` a
+    real dataset (:func:`apr_small.data.chapter.real_scene`), or ``None`` for the synthetic scene.
+    An unknown scene name raises ``ValueError`` naming the known ones."""
+    from ..data.chapter import REAL_SCENE_MAP, real_scene
+    from ..scenes import list_scenes
+
+    if scene not in REAL_SCENE_MAP:
+        raise ValueError(f"unknown scene {scene!r}; known scenes: {', '.join(list_scenes())}")
+    real = real_scene(scene)
+    return None if real is None else real[0]
+
+
+def has_novel_split(scene: str) -> bool:
+    """Whether ``scene`` has a novel-viewpoint split (:func:`novel_data`): the synthetic scenes do, a
+    real dataset (``APR_SEVEN_SCENES`` / ``APR_CAMBRIDGE`` set, :func:`real_source`) does not."""
+    return real_source(scene) is None
+
+
+def has_conditions(scene: str) -> bool:
+    """Whether ``scene`` can be rendered under controlled conditions (:func:`condition_data`: the
+    training light, objects at rest): the synthetic scenes can, a real dataset cannot."""
+    return real_source(scene) is None
+
+
+def real_data_note(scene: str, what: str, lacks: str = "novel-viewpoint split") -> str:
+    """The sentence a chapter prints when it skips ``what`` because ``scene`` is a real dataset
+    that has no ``lacks``: ``"Skipped on real data: <what>: 'office' is read from $APR_SEVEN_SCENES
+    (7-Scenes office at /data/7scenes), which has no novel-viewpoint split."`` (starts with
+    :data:`REAL_DATA_SKIP`). ``ValueError`` when ``scene`` is synthetic (nothing is skipped)."""
+    from ..data.chapter import real_scene
+
+    real = real_scene(scene) if real_source(scene) is not None else None
+    if real is None:
+        raise ValueError(f"{scene!r} is the synthetic scene (neither APR_SEVEN_SCENES nor APR_CAMBRIDGE replaces "
+                         "it): nothing is skipped")
+    env, root, name = real
+    dataset = "7-Scenes" if env == "APR_SEVEN_SCENES" else "Cambridge Landmarks"
+    return f"{REAL_DATA_SKIP} {what}: {scene!r} is read from ${env} ({dataset} {name} at {root}), which has no {lacks}."
+
+
 def novel_data(scene: str, image_size: int | None = None, **kw):
     """The novel-viewpoint test split of ``scene``: views no training sequence covers.
 
-    Synthetic scenes only (a real dataset has no such split): raises ``ValueError`` when
-    ``APR_SEVEN_SCENES`` / ``APR_CAMBRIDGE`` replace the scene.
+    Synthetic scenes only (a real dataset has no such split): raises ``ValueError`` naming the
+    variable when ``APR_SEVEN_SCENES`` / ``APR_CAMBRIDGE`` replace the scene. Ask
+    :func:`has_novel_split` first; :func:`evaluate_novel` skips such a scene instead.
     """
     from ..data import SyntheticScene
-    from ..data.chapter import real_scene
 
-    real = real_scene(scene)
-    if real is not None:
-        raise ValueError(f"{scene!r} is read from ${real[0]}: a real dataset has no novel-viewpoint split")
+    env = real_source(scene)
+    if env is not None:
+        raise ValueError(f"{scene!r} is read from ${env}: a real dataset has no novel-viewpoint split "
+                         "(check experiments.has_novel_split(scene) first)")
     size = image_size or default_image_size()
     return SyntheticScene(scene, "novel", image_size=size, **_split_kw("novel", kw))
-
 
 
 def condition_data(scene: str, light: str | None = None, freeze_objects: bool = False,
@@ -112,9 +165,16 @@ def condition_data(scene: str, light: str | None = None, freeze_objects: bool = 
     ``"test"``: the scene's training or test light instead of the split's own) and
     ``freeze_objects`` (moving objects at rest); see :class:`apr_small.data.SyntheticScene`.
     Evaluation only: chapter 8 separates "the light differs" from "objects moved" with it.
+    Synthetic scenes only: raises ``ValueError`` naming the variable when ``APR_SEVEN_SCENES`` /
+    ``APR_CAMBRIDGE`` replace the scene (its test frames are photographs; ask
+    :func:`has_conditions` first).
     """
     from ..data import SyntheticScene
 
+    env = real_source(scene)
+    if env is not None:
+        raise ValueError(f"{scene!r} is read from ${env}: a real dataset cannot be rendered under a controlled "
+                         "light or with its objects at rest (check experiments.has_conditions(scene) first)")
     size = image_size or default_image_size()
     return SyntheticScene(scene, "test", image_size=size, light=light, freeze_objects=freeze_objects,
                           **_split_kw("test", {}))
@@ -264,7 +324,7 @@ def train_plan(plan: RunPlan, record: bool = True, progress: bool = False) -> Ru
     ckpt = home_dir() / "runs" / f"{plan.name}-{plan.key}"
     # Chapters executed in parallel share runs (chapter 6's PoseNet baselines): the second asker
     # waits here, then resumes the first one's finished checkpoint instead of training it again.
-    with file_lock(home_dir() / "runs" / f".{plan.name}.lock"):
+    with file_lock(run_lock(plan.name)):
         start = time.perf_counter()
         history = fit(plan.model, plan.train_set, loss=plan.loss, epochs=plan.epochs, seed=plan.seed,
                       checkpoint_dir=ckpt, progress=progress, origin=plan.origin, **plan.fit_kwargs)
@@ -380,17 +440,24 @@ def _record(run_name: str, key: str, metrics: dict, config: dict, history, from_
 
 
 def evaluate_novel(result: RunResult, scene: str, evaluate_fn: Callable | None = None,
-                   input_fn: Callable | None = None, image_size: int | None = None) -> dict:
+                   input_fn: Callable | None = None, image_size: int | None = None) -> dict | None:
     """Evaluate a trained run on ``scene``'s novel-viewpoint split; record it as ``<run>_novel``.
 
     No training: the model of ``result`` as it is. ``evaluate_fn(model, dataset) -> metrics``
     replaces :func:`apr_small.evaluate.evaluate` (a sequence or multi-view model); ``input_fn``
     is passed to ``evaluate`` (e.g. RGB-D input). The record names the run it evaluated
     (``of_run``, ``of_key``), so chapter 50 can set it beside the run's test errors.
+
+    A real dataset has no novel split (:func:`has_novel_split`): then nothing is evaluated or
+    recorded, one line saying so is printed (:func:`real_data_note`, naming the variable that
+    made the scene real) and ``None`` is returned.
     """
     from ..evaluate import evaluate
     from .results import record_run
 
+    if not has_novel_split(scene):
+        print(real_data_note(scene, f"the novel-viewpoint evaluation of {result.name}"))
+        return None
     novel = novel_data(scene, image_size=image_size)
     metrics = (evaluate(result.model, novel, input_fn=input_fn) if evaluate_fn is None
                else evaluate_fn(result.model, novel))
@@ -423,10 +490,39 @@ def standard_run(run_name: str, build: Callable[[], nn.Module], scene: str, loss
     return train_and_evaluate(run_name, build, train, test, loss=loss, seed=seed, epochs=epochs, steps=steps, **kw)
 
 
+def run_lock(run_name: str) -> Path:
+    """The lock file :func:`train_plan` holds while it trains or loads the run ``run_name``."""
+    return home_dir() / "runs" / f".{run_name}.lock"
+
+
+def free_first(names: list[str], train: Callable[[int], RunResult]) -> list[RunResult]:
+    """``[train(0), train(1), ...]`` for the runs ``names``, in that order, but trained free runs first.
+
+    Two chapters executed at once often ask for the same seeds (every architecture chapter's
+    PoseNet baseline): the second would wait for the first's seed 0 while it trains, then for
+    its seed 1. Here a run whose lock another process holds now (:func:`run_lock`) is put off
+    while another seed can be trained, so the two chapters split the seeds between them. Only
+    the order changes: every run is the same run (its own seed, data order and key), and when
+    only busy runs are left, the first one is waited for.
+    """
+    from ..io import lock_is_free
+
+    out: dict[int, RunResult] = {}
+    pending = list(range(len(names)))
+    while pending:
+        i = next((j for j in pending if lock_is_free(run_lock(names[j]))), pending[0])
+        out[i] = train(i)
+        pending.remove(i)
+    return [out[i] for i in range(len(names))]
+
+
 def seed_runs(run_name: str, build: Callable[[], nn.Module], scene: str, seeds=HEADLINE_SEEDS,
               **kw) -> list[RunResult]:
-    """:func:`standard_run` once per seed, named by :func:`seed_name`; the results in seed order."""
-    return [standard_run(seed_name(run_name, s), build, scene, seed=s, **kw) for s in seeds]
+    """:func:`standard_run` once per seed, named by :func:`seed_name`; the results in seed order
+    (trained in :func:`free_first` order)."""
+    seeds = list(seeds)
+    names = [seed_name(run_name, s) for s in seeds]
+    return free_first(names, lambda i: standard_run(names[i], build, scene, seed=seeds[i], **kw))
 
 
 def protocol_plan(family: str | Protocol, scene: str, seed: int = 0, image_size: int | None = None) -> RunPlan:
@@ -455,8 +551,12 @@ def protocol_run(family: str | Protocol, scene: str, seed: int = 0, image_size: 
 
 def protocol_runs(family: str | Protocol, scene: str, seeds=HEADLINE_SEEDS,
                   image_size: int | None = None) -> list[RunResult]:
-    """:func:`protocol_run` once per seed (runs ``<stem>``, ``<stem>_seed1``, ...), in seed order."""
-    return [protocol_run(family, scene, seed=s, image_size=image_size) for s in seeds]
+    """:func:`protocol_run` once per seed (runs ``<stem>``, ``<stem>_seed1``, ...), in seed order
+    (trained in :func:`free_first` order)."""
+    row = family if isinstance(family, Protocol) else protocols.protocol(family)
+    seeds = list(seeds)
+    return free_first([seed_name(row.stem(scene), s) for s in seeds],
+                      lambda i: protocol_run(row, scene, seed=seeds[i], image_size=image_size))
 
 
 def baseline(scene: str, seed: int = 0, image_size: int | None = None) -> RunResult:
@@ -470,5 +570,5 @@ def baseline(scene: str, seed: int = 0, image_size: int | None = None) -> RunRes
 
 
 def baseline_seeds(scene: str, seeds=HEADLINE_SEEDS, image_size: int | None = None) -> list[RunResult]:
-    """:func:`baseline` for every seed of a headline comparison."""
-    return [baseline(scene, seed=s, image_size=image_size) for s in seeds]
+    """:func:`baseline` for every seed of a headline comparison (:func:`protocol_runs` of ``posenet``)."""
+    return protocol_runs("posenet", scene, seeds, image_size=image_size)

@@ -27,7 +27,9 @@ def load_scene_for_chapter(name: str, split: str, image_size=64, depth: bool = T
     load the real 7-Scenes scene of the same name; with ``APR_CAMBRIDGE=/path`` ``street``
     loads ShopFacade and ``dynamic`` KingsCollege (pedestrians, changing light). ``**kw``
     goes to :class:`SyntheticScene` only, except ``augment`` (an item augmentation such as
-    :class:`~apr_small.data.augment.RollAugment`), which a real dataset applies too. ``depth``:
+    :class:`~apr_small.data.augment.RollAugment`), which a real dataset applies too: a real
+    split is the one its files list, whatever ``n_seq`` or ``frames_per_seq`` say (a chapter
+    that varies them asks :func:`apr_small.course.experiments.real_source` first). ``depth``:
     whether a real 7-Scenes copy loads its depth maps (``False`` for a model that takes RGB only:
     they are then neither checked nor read); a synthetic scene always renders depth.
     """

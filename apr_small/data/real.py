@@ -55,6 +55,12 @@ class _RealBase(torch.utils.data.Dataset):
         return torch.tensor([r["frame"] for r in self.records])
 
     @property
+    def seq_ids(self) -> list[int]:
+        """The sequence numbers of the split, in the order their frames are loaded (as a
+        :class:`~apr_small.data.SyntheticScene`'s ``seq_ids``)."""
+        return list(dict.fromkeys(r["seq"] for r in self.records))
+
+    @property
     def images(self) -> torch.Tensor:
         if getattr(self, "_images", None) is None:
             items = [self._load(i) for i in range(len(self))]
