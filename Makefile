@@ -36,8 +36,10 @@ book: $(STAMP)
 	$(BIN)/python -m apr_small.booktools.html_check _build/html
 
 ## Unit tests + every chapter executed in smoke mode.
+## TEST_JOBS: test processes at once (pytest-xdist; TEST_JOBS=0 runs them in this process)
+TEST_JOBS ?= 2
 test: $(STAMP)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n $(TEST_JOBS)
 
 ## Student edition (_build/student): notebooks without solutions that read well in plain Jupyter,
 ## the HTML book without solutions or instructor pages, the chapters as an nbgrader course in

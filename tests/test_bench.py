@@ -59,7 +59,9 @@ def test_format_step_table_shows_errors_and_percentages():
              "rows": [{"family": "posenet", "images_per_step": 32, "gflop_per_step": 1.0, "ms_per_step_1t": 50.0,
                        "gflops_1t": 20.0, "peak_fraction_1t": 0.5}, {"family": "x", "error": "boom"}]}
     text = bench.format_step_table(table)
-    assert "| posenet | 32 | 1.00 | 50.0 | – | 20.0 | 50 % | – | – |" in text
+    assert "| posenet | 32 | 1.00 | 50.0 | – | 20.0 | 50 % | – | – | – |" in text
+    table["rows"][0].update(ms_per_step_2t=40.0)    # two 1-thread jobs: 2 x 40 / 50 = 1.6 times one 2-thread job
+    assert "| 1.60x |" in bench.format_step_table(table)
     assert "| x | boom |" in text and "40.0 ms per reference step" in text
 
 

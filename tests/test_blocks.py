@@ -344,3 +344,30 @@ def test_keep_attention_false_stores_nothing():
     m = PositionAttention(16, keep_attention=False)
     m(_x(c=16))
     assert m.last_attention is None
+
+
+@pytest.mark.parametrize("max_minus", [True, False])
+def test_fused_channel_attention_matches_explicit(max_minus):
+    """attention_maps_off: DANet's channel attention and the DAM give the explicit outputs and
+    gradients through the fused path, keep no new map, and get their setting back."""
+    from apr_small.models.blocks import attention_maps_off
+
+    torch.manual_seed(0)
+    dam = DualAttention(16, max_minus_energy=max_minus)
+    for p in (dam.position.gamma, dam.channel.gamma):
+        p.data.fill_(0.5)
+    x = torch.randn(3, 16, 4, 4).contiguous(memory_format=torch.channels_last).requires_grad_()
+    explicit = dam(x)
+    (gx_explicit,) = torch.autograd.grad(explicit.square().sum(), x)
+    kept = dam.last_attention
+    with attention_maps_off(dam):
+        assert not dam.keep_attention
+        fused = dam(x)
+        (gx_fused,) = torch.autograd.grad(fused.square().sum(), x)
+    assert dam.last_attention is kept                      # left as it was
+    assert dam.keep_attention and not dam.channel.keep_attention  # each module's own setting back
+    assert torch.allclose(fused, explicit, atol=1e-5)
+    assert torch.allclose(gx_fused, gx_explicit, atol=1e-4)
+    with pytest.raises(RuntimeError), attention_maps_off(dam):
+        raise RuntimeError("boom")
+    assert dam.keep_attention

@@ -57,6 +57,12 @@ def test_cache_is_bit_identical_and_corruption_is_detected(small):
     assert torch.equal(fresh.images, tr.images) and torch.equal(fresh.depths, tr.depths)
     npz, manifest = tr.cache_paths()
     assert npz.exists() and manifest.exists()
+    with np.load(npz) as f:  # stored compactly: uint8 colour, uint16 millimetre depth
+        assert f["images"].dtype == np.uint8 and f["depths"].dtype == np.uint16
+        assert torch.equal(torch.from_numpy(f["depths"].astype(np.float32)) / 1000.0, tr.depths)
+    _, depth = tr.scene.render(tr.T_wc, tr.K, tr.height, tr.width, time=tr.seq.float()
+                               + tr.frame.float() / max(tr.frames_per_seq - 1, 1), light=tr.scene.light_for("train"))
+    assert (tr.depths - depth).abs().max() <= 0.0005 + 1e-6  # whole millimetres of the rendered depth
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # a valid cache loads silently
         again = SyntheticScene("office", "train", **SMALL)
@@ -332,7 +338,8 @@ def test_dynamic_scene_controlled_conditions():
     _, depth0 = sc.render(frozen.T_wc, frozen.K, 16, 16, time=torch.zeros(len(frozen)), light=sc.light_for("test"))
     _, depth_t = sc.render(frozen.T_wc, frozen.K, 16, 16, time=torch.full((len(frozen),), 1001.5),
                            light=sc.light_for("test"))
-    assert torch.allclose(frozen.depths, depth0) and not torch.allclose(frozen.depths, depth_t)
+    mm = 0.0005 + 1e-6  # the cache stores depth in whole millimetres
+    assert torch.allclose(frozen.depths, depth0, rtol=0, atol=mm) and not torch.allclose(frozen.depths, depth_t, rtol=0, atol=mm)
     with pytest.raises(ValueError, match="light"):
         SyntheticScene("dynamic", "test", light="dim", **kw)
 

@@ -69,7 +69,18 @@ def test_a_reused_run_keeps_the_record_of_the_chapter_that_trained_it(tmp_path, 
     assert cfg["chapter"] == "06_first" and cfg["reused_by"] == ["08_later"] and cfg["steps"] == 4
     runs = collect_runs()
     assert runs["06_first"]["trained"] == 1 and runs["06_first"]["steps"] == 4
-    assert runs["08_later"] == {"trained": 0, "cached": 1, "steps": 0, "seconds": 0.0, "runs": ["exp_reuse (reused)"]}
+    train_s = cfg["train_s"]
+    assert runs["08_later"] == {"trained": 0, "cached": 1, "steps": 0, "seconds": 0.0, "unpaid_seconds": train_s,
+                                "runs": ["exp_reuse (reused)"]}
+    assert runs["06_first"]["unpaid_seconds"] == 0.0 and runs["06_first"]["seconds"] == train_s
+    # alone from an empty cache, the later chapter would also train the run it reused
+    from apr_small.booktools.sphinx.runs import standalone_seconds, two_thread_factor
+
+    assert standalone_seconds(12.5, runs["08_later"]) == 12.5 + train_s
+    assert standalone_seconds(12.5, None) == 12.5
+    rows = [{"ms_per_step_1t": 10.0, "ms_per_step_2t": 8.0}, {"ms_per_step_1t": 10.0, "ms_per_step_2t": 6.0},
+            {"ms_per_step_1t": 10.0, "ms_per_step_2t": 5.0}, {"family": "x", "error": "boom"}]
+    assert two_thread_factor({"rows": rows}) == 0.6 and two_thread_factor(None) is None
 
 
 def test_code_version_is_stable():
@@ -131,3 +142,21 @@ def test_evaluate_novel_records_the_novel_split_of_a_trained_run(tmp_path, monke
     assert rec["config"]["of_run"] == "posenet_office" and rec["config"]["split"] == "novel"
     assert rec["metrics"]["median_t_m"] == pytest.approx(direct["median_t_m"], rel=1e-5)
     assert "steps" not in rec["config"]          # not a training run: the build report does not count it
+
+
+def test_free_first_trains_runs_that_no_other_process_holds_first(tmp_path, monkeypatch):
+    """Two chapters asking for the same seeds split them: a seed whose lock is held is put off."""
+    from apr_small.io import file_lock
+
+    monkeypatch.setenv("APR_SMALL_HOME", str(tmp_path))
+    order = []
+
+    def train(i):
+        order.append(i)
+        return f"run {i}"
+
+    with file_lock(experiments.run_lock("posenet_office")):   # another chapter trains seed 0 now
+        got = experiments.free_first(["posenet_office", "posenet_office_seed1", "posenet_office_seed2"], train)
+    assert order == [1, 2, 0] and got == ["run 0", "run 1", "run 2"]  # results in seed order
+    order.clear()
+    assert experiments.free_first(["a", "b"], train) == ["run 0", "run 1"] and order == [0, 1]

@@ -138,5 +138,59 @@ def test_build_report_bench_rows_give_reference_steps_and_errors():
                        "ms_per_step_2t": 60.0, "gflops_1t": 20.0, "peak_fraction_1t": 0.5, "peak_fraction_2t": 0.4},
                       {"family": "mvgnn", "error": "RuntimeError: boom"}]}
     rows = bench_rows(table)
-    assert rows[0] == ["canet", "32", "2.00", "100.0", "2.50", "60.0", "20.0", "50 %", "40 %"]
+    assert rows[0] == ["canet", "32", "2.00", "100.0", "2.50", "60.0", "20.0", "50 %", "40 %", "1.20"]
     assert rows[1][:2] == ["mvgnn", "RuntimeError: boom"] and len(rows[1]) == len(rows[0])
+
+
+def test_build_report_lists_the_slowest_cells(tmp_path):
+    from apr_small.booktools.run_chapter import CELL_TIMES_SUFFIX, write_cell_times
+    from apr_small.booktools.sphinx.runs import slowest_cells
+
+    write_cell_times(tmp_path / f"06_posenet{CELL_TIMES_SUFFIX}", [{"cell": 1, "seconds": 2.0, "first_line": "import x"},
+                                                                 {"cell": 4, "seconds": 90.5, "first_line": "runs = ..."}])
+    write_cell_times(tmp_path / f"08_canet{CELL_TIMES_SUFFIX}", [{"cell": 3, "seconds": 40.0, "first_line": "fit()"}])
+    (tmp_path / f"09_bad{CELL_TIMES_SUFFIX}").write_text("not json")   # unreadable: left out, not fatal
+    cells = slowest_cells(tmp_path, n=2)
+    assert [(c["chapter"], c["cell"], c["seconds"]) for c in cells] == [("06_posenet", 4, 90.5), ("08_canet", 3, 40.0)]
+    assert slowest_cells(tmp_path / "none") == []
+
+
+def test_chapter_cost_note_adds_what_another_chapter_trained_and_rendered():
+    from apr_small.booktools.sphinx.runs import chapter_cost
+
+    scenes = [{"file": "office_train.npz", "bytes": 40_000_000, "render_s": 9.0, "rendered_by": "06_posenet",
+               "chapters": ["06_posenet", "08_canet"]},
+              {"file": "dynamic_train.npz", "bytes": 10_000_000, "render_s": 3.0, "rendered_by": "08_canet",
+               "chapters": ["08_canet"]},
+              {"file": "fire_train.npz", "bytes": 5_000_000, "render_s": 2.0, "rendered_by": "06_posenet",
+               "chapters": ["06_posenet"]}]
+    runs = {"trained": 2, "cached": 3, "steps": 2000, "seconds": 150.0, "unpaid_seconds": 90.0, "runs": []}
+    text = chapter_cost("08_canet", 300.0, runs, scenes, factor=0.5)
+    assert "executed in 300 s" in text and "trained 2 runs (2,000 optimisation steps, 150 s of training)" in text
+    assert "loaded 3 from the run cache" in text and "(90 s of their training)" in text
+    assert "2 rendered scene splits, 50 MB on disk (12 s of rendering, 9 s of it done by another chapter" in text
+    # alone: 300 + 90 (runs another chapter trained) + 9 (rendering another chapter did) = 399 s; x 0.5 / 60 = 3 min
+    assert "about 399 s on one thread, about 3 min on two" in text
+    assert "trains no model" in chapter_cost("01_rotations", 5.0, None, scenes, None)
+    assert "renders no scene" in chapter_cost("01_rotations", 5.0, None, scenes, None)
+    assert "no record" in chapter_cost("01_rotations", None, None, [], None)
+
+
+def test_scene_uses_are_recorded_per_chapter(tmp_path, monkeypatch):
+    from apr_small.data import SyntheticScene
+    from apr_small.data.synthetic import scene_costs
+
+    monkeypatch.setenv("APR_SMALL_HOME", str(tmp_path))
+    kw = dict(image_size=8, n_seq=1, frames_per_seq=2)
+    SyntheticScene("office", "test", **kw)                    # outside a chapter: no use recorded
+    monkeypatch.setenv("APR_CHAPTER", "06_posenet")
+    SyntheticScene("office", "test", **kw)
+    monkeypatch.setenv("APR_CHAPTER", "08_canet")
+    SyntheticScene("office", "test", **kw)
+    SyntheticScene("office", "test", **kw)                    # twice: listed once
+    monkeypatch.setenv("APR_CHAPTER", "09_vgg")
+    SyntheticScene("fire", "test", **kw)                      # rendered by this chapter
+    costs = {c["file"].split("_")[0]: c for c in scene_costs()}
+    assert costs["office"]["chapters"] == ["06_posenet", "08_canet"] and costs["office"]["rendered_by"] is None
+    assert costs["fire"]["chapters"] == ["09_vgg"] and costs["fire"]["rendered_by"] == "09_vgg"
+    assert costs["fire"]["render_s"] >= 0 and costs["fire"]["bytes"] > 0

@@ -112,11 +112,22 @@ def execute(path: Path, out_dir: Path, timeout: float = CELL_TIMEOUT_S, nb=None,
     if nb is None:
         nb = jupytext.read(path)
     running: dict = {}
+    cells: list[dict] = []
+
+    def started(cell, cell_index):
+        running.update(index=cell_index, t0=time.perf_counter())
+
+    def executed(cell, cell_index, execute_reply=None):
+        first = next((line for line in cell.source.splitlines() if line.strip() and not line.startswith("#")), "")
+        cells.append({"cell": cell_index, "seconds": round(time.perf_counter() - running["t0"], 2),
+                      "first_line": first[:100]})
+
     start = time.perf_counter()
-    # record_timing=False: no timing metadata in the cells, which the jupyter-cache key includes
+    # record_timing=False: no timing metadata in the cells, which the jupyter-cache key includes;
+    # the cells' seconds go to <chapter>.cells.json beside the executed notebook instead
     client = NotebookClient(nb, timeout=timeout, kernel_name="python3", record_timing=False,
                             resources={"metadata": {"path": str(path.parent.resolve())}},
-                            on_cell_start=lambda cell, cell_index: running.update(index=cell_index))
+                            on_cell_start=started, on_cell_executed=executed)
     try:
         client.execute(env=env if env is not None else chapter_env(path, budget()))
     except CellTimeoutError:
@@ -124,7 +135,21 @@ def execute(path: Path, out_dir: Path, timeout: float = CELL_TIMEOUT_S, nb=None,
     seconds = time.perf_counter() - start
     out_dir.mkdir(parents=True, exist_ok=True)
     nbformat.write(nb, out_dir / f"{path.stem}.ipynb")
+    write_cell_times(out_dir / f"{path.stem}{CELL_TIMES_SUFFIX}", cells)
     return seconds
+
+
+#: beside each executed notebook: the seconds of each of its code cells (the build report's slowest cells)
+CELL_TIMES_SUFFIX = ".cells.json"
+
+
+def write_cell_times(path: Path, cells: list[dict]) -> None:
+    """Write the code cells' seconds ``[{"cell", "seconds", "first_line"}]`` of one execution (atomically)."""
+    import json
+
+    from ..io import atomic_write_text
+
+    atomic_write_text(Path(path), json.dumps(cells, indent=0))
 
 
 def chapter_env(path: Path, budget_name: str, threads: int | None = None) -> dict:

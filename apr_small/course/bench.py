@@ -221,18 +221,29 @@ def format_step_table(table: dict) -> str:
              f"{sp['conv_peak_gflops_1t']:.1f} GFLOP/s at 1 thread, {sp['conv_peak_gflops_2t']:.1f} at 2 "
              f"({sp['measured_at']})", "",
              "| family | images/step | GFLOP/step | ms/step 1 thread | ms/step 2 threads | GFLOP/s 1 t | "
-             "of peak 1 t | GFLOP/s 2 t | of peak 2 t |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "of peak 1 t | GFLOP/s 2 t | of peak 2 t | 2 jobs x 1 t against 1 job x 2 t |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in table["rows"]:
         if "error" in r:
             lines.append(f"| {r['family']} | {r['error']} |")
             continue
         pct = lambda v: f"{100 * v:.0f} %" if isinstance(v, float) else "–"  # noqa: E731
+        gain_text = lambda g: "–" if g is None else f"{g:.2f}x"  # noqa: E731
         lines.append(f"| {r['family']} | {r['images_per_step']} | {fmt(r['gflop_per_step'], '.2f')} | "
                      f"{fmt(r.get('ms_per_step_1t'), '.1f')} | {fmt(r.get('ms_per_step_2t'), '.1f')} | "
                      f"{fmt(r.get('gflops_1t'), '.1f')} | {pct(r.get('peak_fraction_1t'))} | "
-                     f"{fmt(r.get('gflops_2t'), '.1f')} | {pct(r.get('peak_fraction_2t'))} |")
+                     f"{fmt(r.get('gflops_2t'), '.1f')} | {pct(r.get('peak_fraction_2t'))} | "
+                     f"{gain_text(two_jobs_gain(r))} |")
+    lines += ["", "Last column: 2 x (ms at 2 threads) / (ms at 1 thread), the thread layout (see the build report)."]
     return "\n".join(lines)
+
+
+def two_jobs_gain(row: dict) -> float | None:
+    """Throughput of two one-thread jobs against one two-thread job: ``2 ms_2t / ms_1t`` (None when unmeasured)."""
+    one, two = row.get("ms_per_step_1t"), row.get("ms_per_step_2t")
+    if not isinstance(one, (int, float)) or not isinstance(two, (int, float)) or one <= 0:
+        return None
+    return 2.0 * two / one
 
 
 def main(argv: list[str] | None = None) -> list[dict]:

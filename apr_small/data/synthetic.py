@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import time
 import warnings
 import zlib
 from pathlib import Path
@@ -12,7 +13,7 @@ import numpy as np
 import torch
 
 from ..camera import intrinsics
-from ..config import home_dir
+from ..config import chapter, home_dir
 from ..geometry import matrix_to_quat, quat_normalize
 from ..render import RENDERER_VERSION
 from ..io import atomic_write, atomic_write_text, file_lock
@@ -20,7 +21,48 @@ from ..scenes import get_scene
 from .formats import _hw
 
 #: version of the rendered data: part of every cached scene's key
-DATA_VERSION = "2"
+DATA_VERSION = "3"  # 3: depth stored as uint16 millimetres (was float32 metres)
+
+#: beside each cached scene ``<stem>.npz``: ``<stem>.uses.json``, the chapters that loaded or rendered it
+USES_SUFFIX = ".uses.json"
+
+
+def note_scene_use(npz: Path) -> None:
+    """Add the running chapter (:func:`apr_small.config.chapter`; nothing outside a chapter) to the
+    record of the chapters that used the cached scene ``npz``. Called under the scene's lock; a
+    record that cannot be read is started again (it only feeds the build report)."""
+    name = chapter()
+    if name is None:
+        return
+    path = npz.with_name(npz.stem + USES_SUFFIX)
+    try:
+        chapters = list(json.loads(path.read_text()).get("chapters", []))
+    except (OSError, ValueError, AttributeError):
+        chapters = []
+    if name not in chapters:
+        atomic_write_text(path, json.dumps({"chapters": chapters + [name]}, indent=1))
+
+
+def scene_costs() -> list[dict]:
+    """Every cached scene of ``$APR_SMALL_HOME/scenes``: ``{"file", "bytes", "render_s", "rendered_by",
+    "chapters"}`` (``render_s`` and ``rendered_by`` from its manifest when it recorded them, the
+    chapters from :func:`note_scene_use`). For the build report and the chapters' cost notes."""
+    folder = home_dir() / "scenes"
+    out = []
+    for npz in sorted(folder.glob("*.npz")):
+        row = {"file": npz.name, "bytes": npz.stat().st_size, "render_s": None, "rendered_by": None, "chapters": []}
+        try:
+            meta = json.loads(npz.with_suffix(".json").read_text())
+            row.update(render_s=meta.get("render_s"), rendered_by=meta.get("rendered_by"))
+        except (OSError, ValueError):
+            pass
+        try:
+            row["chapters"] = list(json.loads(npz.with_name(npz.stem + USES_SUFFIX).read_text()).get("chapters", []))
+        except (OSError, ValueError, AttributeError):
+            pass
+        out.append(row)
+    return out
+
 
 #: the modules whose source defines what a synthetic frame looks like (hashed into the cache key)
 _DEFINITION_MODULES = ("scenes", "render", "textures", "camera", "geometry", "data/synthetic")
@@ -121,7 +163,7 @@ class SyntheticScene(torch.utils.data.Dataset):
             self.params["freeze_objects"] = True
         arrays = self._load_or_render(cache)
         self.images = torch.from_numpy(arrays["images"]).float().div_(255.0)
-        self.depths = torch.from_numpy(arrays["depths"])
+        self.depths = torch.from_numpy(arrays["depths"].astype(np.float32)).div_(1000.0)  # uint16 mm -> metres
         self.T_wc = torch.from_numpy(arrays["T_wc"])
         self.seq = torch.from_numpy(arrays["seq"]).long()
         self.frame = torch.from_numpy(arrays["frame"]).long()
@@ -165,7 +207,10 @@ class SyntheticScene(torch.utils.data.Dataset):
             depths.append(depth)
             seqs.append(torch.full((n,), s))
             frames.append(torch.arange(n))
-        return {"images": torch.cat(imgs).numpy(), "depths": torch.cat(depths).numpy().astype(np.float32),
+        # stored compactly: colour as uint8, depth as uint16 millimetres (7-Scenes' own depth format;
+        # 1 mm steps, at most 65.535 m): 5 bytes a pixel instead of 7
+        depth_mm = (torch.cat(depths) * 1000.0).round().clamp(0, 65535).numpy().astype(np.uint16)
+        return {"images": torch.cat(imgs).numpy(), "depths": depth_mm,
                 "T_wc": torch.cat(poses).numpy().astype(np.float32), "seq": torch.cat(seqs).numpy().astype(np.int64),
                 "frame": torch.cat(frames).numpy().astype(np.int64)}
 
@@ -177,6 +222,11 @@ class SyntheticScene(torch.utils.data.Dataset):
             return self._load_or_render_locked(npz, manifest)
 
     def _load_or_render_locked(self, npz: Path, manifest: Path) -> dict:
+        arrays = self._load_or_render_cached(npz, manifest)
+        note_scene_use(npz)  # under the scene's lock: which chapters needed it
+        return arrays
+
+    def _load_or_render_cached(self, npz: Path, manifest: Path) -> dict:
         if npz.exists() or manifest.exists():
             problem = None
             try:
@@ -193,9 +243,12 @@ class SyntheticScene(torch.utils.data.Dataset):
             except Exception as err:  # unreadable / truncated / missing half
                 problem = f"it could not be read ({type(err).__name__}: {err})"
             warnings.warn(f"stale or corrupt scene cache {npz} ({problem}); re-rendering it", stacklevel=3)
+        t0 = time.perf_counter()
         arrays = self._render()
+        render_s = time.perf_counter() - t0
         atomic_write(npz, lambda f: np.savez(f, **arrays))
-        atomic_write_text(manifest, json.dumps({"params": self.params, "sha256": _sha(arrays)}, indent=1))
+        atomic_write_text(manifest, json.dumps({"params": self.params, "sha256": _sha(arrays), "render_s": round(render_s, 2),
+                                                "rendered_by": chapter()}, indent=1))
         return arrays
 
     # -- Dataset protocol

@@ -26,13 +26,15 @@ All feature maps are batch-first ``(B, C, H, W)``; ``N = H * W``.
 
 from __future__ import annotations
 
-from typing import Sequence
+from contextlib import contextmanager
+from typing import Iterator, Sequence
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
 __all__ = [
+    "attention_maps_off",
     "SqueezeExcitation",
     "CBAM",
     "PositionAttention",
@@ -87,6 +89,33 @@ class _AttentionModule(nn.Module):
         if self.keep_attention:
             self.last_attention = _detach(attention)
         return (out, attention) if return_attention else out
+
+    def _map_wanted(self, return_attention: bool) -> bool:
+        """Whether this forward must form the attention matrix (kept or returned); when not,
+        the fused ``F.scaled_dot_product_attention`` computes the same output faster
+        (:func:`attention_maps_off` turns the keeping off while a model trains)."""
+        return return_attention or self.keep_attention
+
+
+@contextmanager
+def attention_maps_off(model: nn.Module) -> Iterator[nn.Module]:
+    """Inside the ``with`` block no attention module of ``model`` keeps its map.
+
+    Training needs only the outputs: with ``keep_attention`` off, DANet's channel attention (CA-Net's
+    DAM) takes the fused ``F.scaled_dot_product_attention`` path, which computes the same output
+    without forming the ``C x C`` matrix for autograd (a CA-Net tiny training step about 6 %
+    faster, measured; the same path for VGG-CA-SPM's, TransAPR's and CoAtNet's attention gained
+    nothing and was not kept); ``last_attention`` is left as it was.
+    Each module's own setting comes back on exit (also after an exception).
+    """
+    saved = [(m, m.keep_attention) for m in model.modules() if isinstance(getattr(m, "keep_attention", None), bool)]
+    try:
+        for m, _ in saved:
+            m.keep_attention = False
+        yield model
+    finally:
+        for m, keep in saved:
+            m.keep_attention = keep
 
 
 class _SEWeight(nn.Module):
@@ -248,6 +277,12 @@ class ChannelAttention(_AttentionModule):
         _check_input(self, x, self.channels)
         b, c, h, w = x.shape
         flat = x.flatten(2)                                         # (B, C, N)
+        if not self._map_wanted(return_attention):
+            # the same softmax(+-X X^T) X, fused (one-head attention with scale 1, q = +-X)
+            seq = flat.contiguous().unsqueeze(1)                    # (B, 1, C, N)
+            query = -seq if self.max_minus_energy else seq
+            out = F.scaled_dot_product_attention(query, seq, seq, scale=1.0).view(b, c, h, w)
+            return self.gamma * out + x
         energy = flat @ flat.transpose(1, 2)                        # (B, C, C)
         if self.max_minus_energy:
             # DANet's code: softmax(max - E). Softmax ignores the constant shift, so this
@@ -287,6 +322,8 @@ class DualAttention(_AttentionModule):
 
     def forward(self, x: torch.Tensor, return_attention: bool = False):
         _check_input(self, x, self.channels)
+        if not self._map_wanted(return_attention):                  # the branches' fused paths
+            return self.fuse(self.position(x) + self.channel(x))
         y_p, m = self.position(x, return_attention=True)
         y_c, z = self.channel(x, return_attention=True)
         return self._finish(self.fuse(y_p + y_c), {"position": m, "channel": z}, return_attention)

@@ -425,7 +425,15 @@ def _prepare(run: Run, batch: dict, aug_gen: torch.Generator) -> dict:
 
 def train_epoch(run: Run, epoch: int) -> tuple[float, int]:
     """Train epoch ``epoch`` (0-based): one Adam step per batch. Returns the mean training loss
-    (over every sample of every process) and the number of steps taken."""
+    (over every sample of every process) and the number of steps taken. The attention modules
+    keep no maps meanwhile (:func:`~apr_small.models.blocks.attention_maps_off`: the fused path)."""
+    from ..models.blocks import attention_maps_off
+
+    with attention_maps_off(run.model):
+        return _train_epoch(run, epoch)
+
+
+def _train_epoch(run: Run, epoch: int) -> tuple[float, int]:
     loader, aug_gen = _epoch_batches(run, epoch)     # shuffled, seeded from (seed, epoch)
     run.model.train()
     total, count, step = torch.zeros((), dtype=torch.float64), 0, 0
