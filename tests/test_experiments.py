@@ -81,6 +81,8 @@ def test_a_reused_run_keeps_the_record_of_the_chapter_that_trained_it(tmp_path, 
     rows = [{"ms_per_step_1t": 10.0, "ms_per_step_2t": 8.0}, {"ms_per_step_1t": 10.0, "ms_per_step_2t": 6.0},
             {"ms_per_step_1t": 10.0, "ms_per_step_2t": 5.0}, {"family": "x", "error": "boom"}]
     assert two_thread_factor({"rows": rows}) == 0.6 and two_thread_factor(None) is None
+    busy = [{"ms_per_step_1t": 10.0, "ms_per_step_2t": 70.0}]   # measured on a loaded machine: one thread instead
+    assert two_thread_factor({"rows": busy}) == 1.0
 
 
 def test_code_version_is_stable():

@@ -89,14 +89,16 @@ def standalone_seconds(build_seconds: float, runs_row: dict | None) -> float:
 
 
 def two_thread_factor(table: dict | None) -> float | None:
-    """The median of ``ms_per_step_2t / ms_per_step_1t`` over the step table's families, or None."""
+    """The median of ``ms_per_step_2t / ms_per_step_1t`` over the step table's families, at most 1
+    (a second thread that made a step slower measured a busy machine: a reader would use one
+    thread), or None without a table."""
     ratios = sorted(r["ms_per_step_2t"] / r["ms_per_step_1t"] for r in (table or {}).get("rows", [])
                     if isinstance(r.get("ms_per_step_1t"), (int, float)) and isinstance(r.get("ms_per_step_2t"), (int, float))
                     and r["ms_per_step_1t"] > 0)
     if not ratios:
         return None
     mid = len(ratios) // 2
-    return ratios[mid] if len(ratios) % 2 else 0.5 * (ratios[mid - 1] + ratios[mid])
+    return min(1.0, ratios[mid] if len(ratios) % 2 else 0.5 * (ratios[mid - 1] + ratios[mid]))
 
 
 def speed_index() -> dict | None:
