@@ -163,9 +163,16 @@ def atomic_write(path: Path, write: Callable[[BinaryIO], Any]) -> Path:
     return path
 
 
+class LockBusy(RuntimeError):
+    """:func:`file_lock` with ``wait=False`` found the lock held by another process."""
+
+
 @contextmanager
-def file_lock(path: Path) -> Iterator[Path]:
+def file_lock(path: Path, wait: bool = True) -> Iterator[Path]:
     """Hold an exclusive lock on ``path`` (created if missing) while the block runs.
+
+    ``wait=False``: raise :class:`LockBusy` at once, before the block runs, where another
+    process holds the lock (instead of waiting for it).
 
     Chapters executed in parallel (``python -m apr_small.booktools.run_chapter --jobs 2``) may ask for
     the same scene or the same training run at once; the lock makes the second one wait and
@@ -182,7 +189,10 @@ def file_lock(path: Path) -> Iterator[Path]:
         yield path
         return
     with open(path, "a") as f:
-        fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise LockBusy(f"{path} is locked by another process") from None
         try:
             yield path
         finally:

@@ -153,7 +153,7 @@ def test_free_first_trains_runs_that_no_other_process_holds_first(tmp_path, monk
     monkeypatch.setenv("APR_SMALL_HOME", str(tmp_path))
     order = []
 
-    def train(i):
+    def train(i, wait):
         order.append(i)
         return f"run {i}"
 
@@ -162,3 +162,28 @@ def test_free_first_trains_runs_that_no_other_process_holds_first(tmp_path, monk
     assert order == [1, 2, 0] and got == ["run 0", "run 1", "run 2"]  # results in seed order
     order.clear()
     assert experiments.free_first(["a", "b"], train) == ["run 0", "run 1"] and order == [0, 1]
+    # a run taken between the probe and the lock (LockBusy from train(i, wait=False)) is put off too
+    from apr_small.io import LockBusy
+
+    taken, calls = {"a"}, []
+
+    def racing(i, wait):
+        name = ["a", "b"][i]
+        calls.append((name, wait))
+        if name in taken and not wait:
+            taken.discard(name)  # the other process finishes it meanwhile
+            raise LockBusy(name)
+        return name
+
+    assert experiments.free_first(["a", "b"], racing) == ["a", "b"]
+    assert calls == [("a", False), ("b", False), ("a", False)]
+
+
+def test_file_lock_without_waiting_raises_lock_busy(tmp_path):
+    from apr_small.io import LockBusy, file_lock
+
+    with file_lock(tmp_path / "x.lock"):
+        with pytest.raises(LockBusy), file_lock(tmp_path / "x.lock", wait=False):
+            pass
+    with file_lock(tmp_path / "x.lock", wait=False):  # free again
+        pass

@@ -307,7 +307,7 @@ def plan_run(
                    config, run_key(config), origin)
 
 
-def train_plan(plan: RunPlan, record: bool = True, progress: bool = False) -> RunResult:
+def train_plan(plan: RunPlan, record: bool = True, progress: bool = False, wait: bool = True) -> RunResult:
     """Train ``plan`` with :func:`apr_small.train.fit` (or load its finished checkpoint), evaluate, record.
 
     The checkpoint is ``home_dir()/runs/<name>-<key>``: an identical run asked for again (by
@@ -315,6 +315,8 @@ def train_plan(plan: RunPlan, record: bool = True, progress: bool = False) -> Ru
     last step (a fixed schedule, no model selection on the test split). ``train_seconds`` is
     the training time of the run that produced the weights; ``from_cache`` says whether this
     call loaded them from the checkpoint of an identical finished run instead of training.
+    ``wait=False``: raise :class:`~apr_small.io.LockBusy` at once where another process is
+    training or loading this run now (:func:`free_first` then trains another seed first).
     The final weights' digest is recorded (:func:`remember_weights`); a finished checkpoint whose
     weights differ from that record or from the run's result raises
     :class:`~apr_small.train.CheckpointError` (:func:`verify_weights`) and records nothing.
@@ -324,7 +326,7 @@ def train_plan(plan: RunPlan, record: bool = True, progress: bool = False) -> Ru
     ckpt = home_dir() / "runs" / f"{plan.name}-{plan.key}"
     # Chapters executed in parallel share runs (chapter 6's PoseNet baselines): the second asker
     # waits here, then resumes the first one's finished checkpoint instead of training it again.
-    with file_lock(run_lock(plan.name)):
+    with file_lock(run_lock(plan.name), wait=wait):
         start = time.perf_counter()
         history = fit(plan.model, plan.train_set, loss=plan.loss, epochs=plan.epochs, seed=plan.seed,
                       checkpoint_dir=ckpt, progress=progress, origin=plan.origin, **plan.fit_kwargs)
@@ -345,7 +347,7 @@ def train_plan(plan: RunPlan, record: bool = True, progress: bool = False) -> Ru
 def train_and_evaluate(run_name: str, build: Callable[[], nn.Module], train_set, test_set,
                        loss: Callable | None = None, seed: int = 0, epochs: int | None = None, record: bool = True,
                        progress: bool = False, steps: int | None = None, evaluate_fn: Callable | None = None,
-                       **fit_kwargs) -> RunResult:
+                       wait: bool = True, **fit_kwargs) -> RunResult:
     """Build a model with ``build()`` after seeding, train, evaluate on ``test_set``, record:
     :func:`train_plan` of :func:`plan_run` (see both).
 
@@ -353,10 +355,11 @@ def train_and_evaluate(run_name: str, build: Callable[[], nn.Module], train_set,
     ``augment``, ``input_fn``...). Never wall-clock time, so every machine gives the same
     numbers. ``evaluate_fn(model, test_set) -> metrics`` replaces :func:`apr_small.evaluate.evaluate` (e.g.
     :func:`apr_small.data.samplers.evaluate_centres` for a sequence model); it is part of the run key.
+    ``wait``: :func:`train_plan`'s.
     """
     plan = plan_run(run_name, build, train_set, test_set, loss=loss, seed=seed, epochs=epochs, steps=steps,
                     evaluate_fn=evaluate_fn, **fit_kwargs)
-    return train_plan(plan, record=record, progress=progress)
+    return train_plan(plan, record=record, progress=progress, wait=wait)
 
 
 #: the file beside a run's checkpoint that holds the digest of its final weights
@@ -477,17 +480,19 @@ def seed_name(run_name: str, seed: int) -> str:
 
 def standard_run(run_name: str, build: Callable[[], nn.Module], scene: str, loss: Callable | None = None,
                  seed: int = 0, epochs: int | None = None, image_size: int | None = None,
-                 steps: int | None = None, train_kw: dict | None = None, **overrides) -> RunResult:
+                 steps: int | None = None, train_kw: dict | None = None, wait: bool = True,
+                 **overrides) -> RunResult:
     """Train ``build()`` on ``scene`` with :func:`~apr_small.course.protocols.standard_fit` (plus
     ``overrides``) and evaluate.
 
     ``steps`` defaults to :func:`~apr_small.course.protocols.standard_steps`; ``train_kw`` changes the training split
     (:func:`scene_data`). The run is recorded as ``<run_name>`` and cached like
-    :func:`train_and_evaluate`.
+    :func:`train_and_evaluate` (``wait``: :func:`train_plan`'s).
     """
     train, test = scene_data(scene, image_size=image_size, **(train_kw or {}))
     kw = dict(protocols.standard_fit(), **overrides)
-    return train_and_evaluate(run_name, build, train, test, loss=loss, seed=seed, epochs=epochs, steps=steps, **kw)
+    return train_and_evaluate(run_name, build, train, test, loss=loss, seed=seed, epochs=epochs, steps=steps,
+                              wait=wait, **kw)
 
 
 def run_lock(run_name: str) -> Path:
@@ -495,24 +500,35 @@ def run_lock(run_name: str) -> Path:
     return home_dir() / "runs" / f".{run_name}.lock"
 
 
-def free_first(names: list[str], train: Callable[[int], RunResult]) -> list[RunResult]:
-    """``[train(0), train(1), ...]`` for the runs ``names``, in that order, but trained free runs first.
+def free_first(names: list[str], train: Callable[[int, bool], RunResult]) -> list[RunResult]:
+    """``[train(0, ...), train(1, ...), ...]`` for the runs ``names``, in that order, but free runs first.
 
     Two chapters executed at once often ask for the same seeds (every architecture chapter's
     PoseNet baseline): the second would wait for the first's seed 0 while it trains, then for
-    its seed 1. Here a run whose lock another process holds now (:func:`run_lock`) is put off
-    while another seed can be trained, so the two chapters split the seeds between them. Only
-    the order changes: every run is the same run (its own seed, data order and key), and when
-    only busy runs are left, the first one is waited for.
+    its seed 1. Here a run whose lock another process holds (:func:`run_lock`) is put off while
+    another seed can be trained, so the two chapters split the seeds between them.
+    ``train(i, wait)`` trains or loads run ``i``; with ``wait=False`` it must raise
+    :class:`~apr_small.io.LockBusy` instead of waiting (:func:`train_plan`'s ``wait``): a
+    probe of the lock alone would race with the other process between the probe and the
+    lock (in a cold build both chapters then waited for the same seeds). Only the order
+    changes: every run is the same run (its own seed, data order and key); when every run
+    left is busy, the first one is waited for.
     """
-    from ..io import lock_is_free
+    from ..io import LockBusy, lock_is_free
 
     out: dict[int, RunResult] = {}
     pending = list(range(len(names)))
     while pending:
-        i = next((j for j in pending if lock_is_free(run_lock(names[j]))), pending[0])
-        out[i] = train(i)
-        pending.remove(i)
+        for j in [j for j in pending if lock_is_free(run_lock(names[j]))]:
+            try:
+                out[j] = train(j, False)
+            except LockBusy:  # taken since the probe: try the next one
+                continue
+            pending.remove(j)
+            break
+        else:
+            out[pending[0]] = train(pending[0], True)
+            pending.pop(0)
     return [out[i] for i in range(len(names))]
 
 
@@ -522,7 +538,7 @@ def seed_runs(run_name: str, build: Callable[[], nn.Module], scene: str, seeds=H
     (trained in :func:`free_first` order)."""
     seeds = list(seeds)
     names = [seed_name(run_name, s) for s in seeds]
-    return free_first(names, lambda i: standard_run(names[i], build, scene, seed=seeds[i], **kw))
+    return free_first(names, lambda i, wait: standard_run(names[i], build, scene, seed=seeds[i], wait=wait, **kw))
 
 
 def protocol_plan(family: str | Protocol, scene: str, seed: int = 0, image_size: int | None = None) -> RunPlan:
@@ -542,11 +558,12 @@ def protocol_plan(family: str | Protocol, scene: str, seed: int = 0, image_size:
                     evaluate_fn=row.evaluate_fn, **row.fit_kwargs())
 
 
-def protocol_run(family: str | Protocol, scene: str, seed: int = 0, image_size: int | None = None) -> RunResult:
+def protocol_run(family: str | Protocol, scene: str, seed: int = 0, image_size: int | None = None,
+                 wait: bool = True) -> RunResult:
     """Train (or load from the run cache) a family's headline run on ``scene``: :func:`train_plan`
-    of :func:`protocol_plan`. ``python -m apr_small.train --model <family> --scene <scene>``
-    trains the same run (same run key)."""
-    return train_plan(protocol_plan(family, scene, seed, image_size))
+    of :func:`protocol_plan` (``wait``: :func:`train_plan`'s). ``python -m apr_small.train --model
+    <family> --scene <scene>`` trains the same run (same run key)."""
+    return train_plan(protocol_plan(family, scene, seed, image_size), wait=wait)
 
 
 def protocol_runs(family: str | Protocol, scene: str, seeds=HEADLINE_SEEDS,
@@ -556,7 +573,7 @@ def protocol_runs(family: str | Protocol, scene: str, seeds=HEADLINE_SEEDS,
     row = family if isinstance(family, Protocol) else protocols.protocol(family)
     seeds = list(seeds)
     return free_first([seed_name(row.stem(scene), s) for s in seeds],
-                      lambda i: protocol_run(row, scene, seed=seeds[i], image_size=image_size))
+                      lambda i, wait: protocol_run(row, scene, seed=seeds[i], image_size=image_size, wait=wait))
 
 
 def baseline(scene: str, seed: int = 0, image_size: int | None = None) -> RunResult:
