@@ -3,6 +3,12 @@
 import os
 import socket
 
+# make test runs two pytest-xdist workers on two cores: one torch/OpenMP thread each (here, before
+# torch is imported, and for the kernels and processes they start), or four threads fight for two cores
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    os.environ["OMP_NUM_THREADS"] = "1"
+    os.environ["MKL_NUM_THREADS"] = "1"
+
 import pytest
 from hypothesis import HealthCheck, settings
 

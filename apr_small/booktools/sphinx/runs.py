@@ -339,7 +339,8 @@ def chapter_cost(chapter: str, build_seconds: float | None, runs_row: dict | Non
     text = (f"In this build the chapter executed in {build_seconds:,.0f} s (one thread, next to another chapter). "
             + " ".join(parts) + f" Executed alone from an empty cache it would take about {alone:,.0f} s on one thread")
     if factor:
-        text += f", about {alone * factor / 60:.0f} min on two"
+        two = alone * factor
+        text += f", about {two:.0f} s on two" if two < 90 else f", about {two / 60:.0f} min on two"
     return text + " (an estimate from this build's records; the build report explains it)."
 
 

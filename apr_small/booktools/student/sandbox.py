@@ -174,6 +174,11 @@ def bwrap_command(bwrap: str, box: Path, command: list[str], env: dict[str, str]
         if "--disable-userns" in features:
             args.append("--disable-userns")
     args += ["--die-with-parent", "--new-session"]
+    # the private /tmp and /dev/shm first: a prefix that lives under /tmp (a checkout's .venv there)
+    # is then bound on top of the empty tmpfs instead of being hidden by it
+    args += ["--proc", "/proc", "--dev", "/dev"]
+    for tmpfs in ("/tmp", "/dev/shm"):
+        args += (["--size", str(limits.tmp_bytes)] if "--size" in features else []) + ["--tmpfs", tmpfs]
     for a in _ancestors(ro + [BOX]):
         args += (["--perms", "0755"] if "--perms" in features else []) + ["--dir", a]
     for p in ro:
@@ -185,9 +190,6 @@ def bwrap_command(bwrap: str, box: Path, command: list[str], env: dict[str, str]
             args += ["--ro-bind", top, top]
     for p in ETC:
         args += ["--ro-bind-try", p, p]
-    args += ["--proc", "/proc", "--dev", "/dev"]
-    for tmpfs in ("/tmp", "/dev/shm"):
-        args += (["--size", str(limits.tmp_bytes)] if "--size" in features else []) + ["--tmpfs", tmpfs]
     args += ["--bind", str(box), BOX, "--chdir", BOX, "--clearenv"]
     for key, value in env.items():
         args += ["--setenv", key, value]
