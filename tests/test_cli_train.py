@@ -50,8 +50,11 @@ def test_run_writes_metrics_refuses_a_rerun_and_resume_does_not_train(tmp_path, 
     assert "nothing trained now" in capsys.readouterr().out
 
 
-def test_defaults_are_the_books_baseline_run(tmp_path):
+def test_defaults_are_the_books_baseline_run(tmp_path, monkeypatch):
     """Without --epochs/--lr/--batch-size the command trains experiments.baseline's run: same numbers, same key."""
+    # a private run cache: the session's may hold this baseline trained by a chapter's kernel at
+    # another torch thread count (make test gives each worker one thread), whose sums round otherwise
+    monkeypatch.setenv("APR_SMALL_HOME", str(tmp_path / "home"))
     assert run(tmp_path) == 0
     book = experiments.baseline("office")
     r = result(tmp_path)

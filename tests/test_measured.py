@@ -35,3 +35,13 @@ def test_measured_section_from_a_build_and_written_between_the_markers(tmp_path,
     assert "old numbers" not in out and out.startswith("# Title\n\nbefore\n\n") and out.endswith("\n\nafter\n")
     with pytest.raises(ValueError, match="no measured section"):
         measured.replace_section("# no markers\n", section)
+
+
+def test_the_readme_carries_a_generated_measured_section():
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    start, end = text.find(measured.START), text.find(measured.END)
+    assert 0 <= start < end, "the README lost the markers of its measured section"
+    assert "Measured by the cold `make book` of commit `" in text[start:end], \
+        "regenerate it after a cold build: python -m apr_small.booktools.measured --write README.md"
