@@ -202,21 +202,14 @@ def file_lock(path: Path, wait: bool = True) -> Iterator[Path]:
 def lock_is_free(path: Path) -> bool:
     """Whether no process holds :func:`file_lock` on ``path`` at this moment (a probe: the answer
     may be stale by the time the caller acts on it, so use it to choose an order, not to skip a
-    lock). True where ``fcntl`` does not exist, or the lock file does not exist yet."""
-    path = Path(path)
+    lock). True where ``fcntl`` does not exist, or the lock file does not exist yet (not created here)."""
+    if not Path(path).exists():
+        return True
     try:
-        import fcntl
-    except ImportError:  # pragma: no cover - Windows
-        return True
-    if not path.exists():
-        return True
-    with open(path, "a") as f:
-        try:
-            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            return False
-        fcntl.flock(f.fileno(), fcntl.LOCK_UN)
-        return True
+        with file_lock(path, wait=False):
+            return True
+    except LockBusy:
+        return False
 
 
 class LockHeld(RuntimeError):

@@ -17,7 +17,6 @@ Reads ``_build/executed/execution.json`` (the chapter runner), the ``speed_index
 from __future__ import annotations
 
 import argparse
-import json
 import subprocess
 import sys
 from pathlib import Path
@@ -61,14 +60,12 @@ def measured_section(root: Path, test_seconds: float | None = None) -> str:
     from ..course import results
     from ..course.bench import format_step_table
     from ..data.synthetic import scene_costs
-    from .run_chapter import EXECUTION_SUMMARY
-    from .sphinx.runs import collect_runs, standalone_seconds, two_thread_factor
+    from .sphinx.runs import collect_runs, execution_summary, rendered_for, standalone_seconds, two_thread_factor
 
     root = Path(root)
-    try:
-        summary = json.loads((root / "_build" / "executed" / EXECUTION_SUMMARY).read_text())
-    except (OSError, ValueError):
-        raise SystemExit(f"no chapter execution record in {root / '_build' / 'executed'}: run make book first") from None
+    summary = execution_summary(root)
+    if summary is None:
+        raise SystemExit(f"no chapter execution record in {root / '_build' / 'executed'}: run make book first")
     try:
         index = results.load_result("speed_index")["metrics"]
     except FileNotFoundError:
@@ -81,9 +78,7 @@ def measured_section(root: Path, test_seconds: float | None = None) -> str:
     ref_k = lambda s: s / (ms / 1000.0) / 1000.0  # noqa: E731  seconds -> thousands of reference steps
     runs, scenes, factor = collect_runs(), scene_costs(), two_thread_factor(steps_table)
     chapters = {Path(k).stem: float(v) for k, v in summary.get("chapters", {}).items()}
-    render_other = {ch: sum(float(sc.get("render_s") or 0.0) for sc in scenes
-                            if ch in sc.get("chapters", []) and sc.get("rendered_by") != ch) for ch in chapters}
-    alone = {ch: standalone_seconds(s, runs.get(ch)) + render_other[ch] for ch, s in chapters.items()}
+    alone = {ch: standalone_seconds(s, runs.get(ch)) + rendered_for(ch, scenes) for ch, s in chapters.items()}
     total, wall = sum(chapters.values()), float(summary.get("wall_s", 0.0))
     trained_steps = sum(r["steps"] for r in runs.values())
     trained_s = sum(r["seconds"] for r in runs.values())

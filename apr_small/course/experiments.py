@@ -131,11 +131,10 @@ def real_data_note(scene: str, what: str, lacks: str = "novel-viewpoint split") 
     :data:`REAL_DATA_SKIP`). ``ValueError`` when ``scene`` is synthetic (nothing is skipped)."""
     from ..data.chapter import real_scene
 
-    real = real_scene(scene) if real_source(scene) is not None else None
-    if real is None:
+    if real_source(scene) is None:  # also refuses an unknown scene by name
         raise ValueError(f"{scene!r} is the synthetic scene (neither APR_SEVEN_SCENES nor APR_CAMBRIDGE replaces "
                          "it): nothing is skipped")
-    env, root, name = real
+    env, root, name = real_scene(scene)
     dataset = "7-Scenes" if env == "APR_SEVEN_SCENES" else "Cambridge Landmarks"
     return f"{REAL_DATA_SKIP} {what}: {scene!r} is read from ${env} ({dataset} {name} at {root}), which has no {lacks}."
 

@@ -20,16 +20,24 @@ from sphinx.util.docutils import SphinxDirective
 
 __all__ = ["setup", "collect_runs", "execution_sentence", "speed_index", "reference_steps", "speed_sentence",
            "bench_rows", "standalone_seconds", "standalone_sentence", "two_thread_factor", "slowest_cells",
-           "chapter_cost"]
+           "chapter_cost", "execution_summary", "rendered_for"]
+
+
+def _placeholder(node_class: type) -> type:
+    """A directive without content that leaves one ``node_class`` node, filled in at ``doctree-resolved``."""
+
+    class Placeholder(SphinxDirective):
+        def run(self):
+            return [node_class()]
+
+    return Placeholder
 
 
 class runs_table_node(nodes.General, nodes.Element):  # noqa: N801 (docutils node naming)
     pass
 
 
-class RunsTable(SphinxDirective):
-    def run(self):
-        return [runs_table_node()]
+RunsTable = _placeholder(runs_table_node)
 
 
 def collect_runs() -> dict:
@@ -99,6 +107,27 @@ def two_thread_factor(table: dict | None) -> float | None:
         return None
     mid = len(ratios) // 2
     return min(1.0, ratios[mid] if len(ratios) % 2 else 0.5 * (ratios[mid - 1] + ratios[mid]))
+
+
+def execution_summary(root) -> dict | None:
+    """The chapter runner's record of this build's execution (``_build/executed/execution.json`` under
+    the book's ``root``, :func:`apr_small.booktools.run_chapter.write_summary`), or None."""
+    import json
+    from pathlib import Path
+
+    from ..run_chapter import EXECUTION_SUMMARY
+
+    try:
+        return json.loads((Path(root) / "_build" / "executed" / EXECUTION_SUMMARY).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def rendered_for(chapter: str, scenes: list[dict]) -> float:
+    """Seconds of rendering that another chapter did for ``chapter``: the recorded ``render_s`` of the
+    scene splits it used (:func:`apr_small.data.synthetic.scene_costs`) that it did not render itself."""
+    return sum(float(sc.get("render_s") or 0.0) for sc in scenes
+               if chapter in sc.get("chapters", []) and sc.get("rendered_by") != chapter)
 
 
 def speed_index() -> dict | None:
@@ -174,9 +203,7 @@ class execution_node(nodes.General, nodes.Element):  # noqa: N801
     pass
 
 
-class ExecutionSummary(SphinxDirective):
-    def run(self):
-        return [execution_node()]
+ExecutionSummary = _placeholder(execution_node)
 
 
 def execution_sentence(summary: dict | None) -> str:
@@ -195,17 +222,10 @@ def execution_sentence(summary: dict | None) -> str:
 
 
 def _fill_execution(app, doctree, docname):
-    import json
     from pathlib import Path
 
-    from ..run_chapter import EXECUTION_SUMMARY
-
     for node in list(doctree.findall(execution_node)):
-        path = Path(app.srcdir) / "_build" / "executed" / EXECUTION_SUMMARY
-        try:
-            summary = json.loads(path.read_text())
-        except (OSError, ValueError):
-            summary = None
+        summary = execution_summary(app.srcdir)
         index = speed_index()
         chapters = (summary or {}).get("chapters", {})
         out = [nodes.paragraph(text=execution_sentence(summary)),
@@ -229,9 +249,7 @@ class bench_node(nodes.General, nodes.Element):  # noqa: N801
     pass
 
 
-class BenchTable(SphinxDirective):
-    def run(self):
-        return [bench_node()]
+BenchTable = _placeholder(bench_node)
 
 
 def bench_rows(table: dict) -> list[list[str]]:
@@ -319,7 +337,7 @@ def chapter_cost(chapter: str, build_seconds: float | None, runs_row: dict | Non
     mine = [sc for sc in scenes if chapter in sc.get("chapters", [])]
     mb = sum(sc["bytes"] for sc in mine) / 1e6
     render_all = sum(float(sc.get("render_s") or 0.0) for sc in mine)
-    render_other = sum(float(sc.get("render_s") or 0.0) for sc in mine if sc.get("rendered_by") != chapter)
+    render_other = rendered_for(chapter, scenes)
     parts = []
     if r.get("trained") or r.get("cached"):
         parts.append(f"It trained {r.get('trained', 0)} run{'s' * (r.get('trained', 0) != 1)} "
@@ -345,19 +363,14 @@ def chapter_cost(chapter: str, build_seconds: float | None, runs_row: dict | Non
 
 
 def _fill_chapter_cost(app, doctree, docname):
-    import json
     from pathlib import Path
 
     from ...data.synthetic import scene_costs
-    from ..run_chapter import EXECUTION_SUMMARY
 
     found = list(doctree.findall(chapter_cost_node))
     if not found:
         return
-    try:
-        summary = json.loads((Path(app.srcdir) / "_build" / "executed" / EXECUTION_SUMMARY).read_text())
-    except (OSError, ValueError):
-        summary = {}
+    summary = execution_summary(app.srcdir) or {}
     seconds = {Path(k).stem: v for k, v in summary.get("chapters", {}).items()}
     runs, scenes, factor = collect_runs(), scene_costs(), two_thread_factor(_bench_table())
     for node in found:
@@ -372,9 +385,7 @@ class scenes_node(nodes.General, nodes.Element):  # noqa: N801
     pass
 
 
-class ScenesTable(SphinxDirective):
-    def run(self):
-        return [scenes_node()]
+ScenesTable = _placeholder(scenes_node)
 
 
 def _fill_scenes(app, doctree, docname):
@@ -399,9 +410,7 @@ class slow_cells_node(nodes.General, nodes.Element):  # noqa: N801
     pass
 
 
-class SlowCells(SphinxDirective):
-    def run(self):
-        return [slow_cells_node()]
+SlowCells = _placeholder(slow_cells_node)
 
 
 def slowest_cells(folder, n: int = 20) -> list[dict]:
